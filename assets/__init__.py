@@ -1,0 +1,1 @@
+"""Packaged data: rover URDF, DEM tiles with provenance, trained agents."""

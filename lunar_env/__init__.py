@@ -1,0 +1,1 @@
+"""Lunar rover simulation: terrain, rover, sensors, reward, env, config."""

@@ -1,0 +1,254 @@
+"""Configuration: frozen dataclasses, one field per setting, units in brackets.
+
+Every constant of the MDP, the terrain recipe, the rover and the sensors is a field
+here. Curriculum stage files (``curricula/*.yaml``) hold overrides only; the loader in
+:mod:`curricula` merges them into these defaults with :func:`merge_overrides`, which
+rejects unknown keys with the list of valid ones.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field, fields, is_dataclass
+from typing import Any, Mapping
+
+
+class ConfigError(ValueError):
+    """A configuration value or key is wrong; the message says how to fix it."""
+
+
+@dataclass(frozen=True)
+class CraterConfig:
+    """Craters drawn from a cumulative size-frequency distribution N(>D) = k·D^-b."""
+
+    # Trask (1966) empirical equilibrium for small lunar craters: N(>D) = 10^-1.1 D^-2
+    # per m² (D in m), i.e. k ≈ 0.079; see Melosh, "Impact Cratering" (1989) §10.
+    density_k: float = 0.079  # [m^(b-2)] SFD coefficient k, craters per m² with D > 1 m
+    exponent: float = 2.0  # [-] SFD slope b
+    density_scale: float = 1.0  # [-] multiplier on k (0 disables craters)
+    d_min: float = 2.0  # [m] smallest crater diameter drawn
+    d_max: float = 40.0  # [m] largest crater diameter drawn
+    # Stopar et al. (2017, Icarus 298): fresh rover-scale craters have d/D ≈ 0.10-0.13.
+    depth_ratio: float = 0.11  # [-] floor depth below the pre-impact surface / D
+    depth_ratio_jitter: float = 0.015  # [-] uniform ± jitter on depth_ratio per crater
+    # Pike (1977): fresh simple craters have rim height ≈ 0.036 D.
+    rim_ratio: float = 0.036  # [-] rim height above the pre-impact surface / D
+    floor_ratio: float = 0.2  # [-] flat floor diameter / D
+    # Fassett & Thomson (2014) profile: ejecta flank decays ~ (r/R)^-3 outside the rim.
+    flank_exponent: float = 3.0  # [-] power-law decay of the outer flank
+    flank_extent: float = 2.0  # [R] flank is drawn out to this many crater radii
+    degradation_max: float = 0.7  # [-] craters get a random degradation in [0, this] (older = shallower)
+
+
+@dataclass(frozen=True)
+class RockConfig:
+    """Rocks baked into the height map from a cumulative rock SFD N(>D) = k·D^-b."""
+
+    # Power law fit to the Surveyor/Apollo rock counts, as used for rover-scale
+    # hazard maps (Li et al. 2017, planetary rover SFD models): N(>D) = 0.0003 D^-2.482
+    # per m² with D in m.
+    density_k: float = 0.0003  # [m^(b-2)] rocks per m² with D > 1 m
+    exponent: float = 2.482  # [-] SFD slope
+    density_scale: float = 1.0  # [-] multiplier on k (0 disables rocks)
+    d_min: float = 0.25  # [m] smallest rock drawn (below a cell it is roughness anyway)
+    d_max: float = 2.0  # [m] largest rock drawn
+    height_ratio: float = 0.5  # [-] rock height / diameter (half-buried boulder)
+
+
+@dataclass(frozen=True)
+class TerrainConfig:
+    """How a stage's height map is made: procedurally, or from a real DEM."""
+
+    source: str = "procedural"  # "procedural" or "dem"
+    size_m: float = 50.0  # [m] side of the square map
+    cell_m: float = 0.25  # [m] grid spacing
+    # fBm roughness (Hurst exponent H: the lunar surface at metre scales has H ≈ 0.7-0.9,
+    # Rosenburg et al. 2011, JGR 116, E02001).
+    fbm_amplitude_m: float = 0.02  # [m] standard deviation of the fBm roughness
+    hurst: float = 0.8  # [-] Hurst exponent of the fBm
+    fbm_max_wavelength_m: float = 50.0  # [m] longest wavelength in the fBm
+    # Large smooth relief (hills, valleys) on top of the fBm, e.g. for real-like scenes.
+    relief_amplitude_m: float = 0.0  # [m] standard deviation of the large-scale relief
+    relief_wavelength_m: float = 200.0  # [m] typical wavelength of that relief
+    craters: CraterConfig = field(default_factory=CraterConfig)
+    rocks: RockConfig = field(default_factory=RockConfig)
+    # Real DEM: read from this file; when it is empty or absent, a procedural map with
+    # the same recipe is made instead and labelled as procedural.
+    dem_path: str = ""  # path to a GeoTIFF / PDS3 .IMG / ISIS3 .cub / .npy DEM
+    dem_vertical_scale: float = 1.0  # [-] heights are multiplied by this ("scaled down")
+    dem_horizontal_scale: float = 1.0  # [-] the DEM's cell size is multiplied by this
+    dem_add_detail: bool = True  # add procedural small craters/roughness/rocks on a resampled DEM
+    memory_budget_mb: float = 512.0  # [MB] refuse maps whose float32 grid would exceed this
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    """Reward (Eqs. 3-6) and termination thresholds."""
+
+    alpha_s: float = 1.0  # [-] Eq. 3 safety factor α_s
+    d_goal: float = 1.0  # [m] Eq. 4 goal radius (the paper does not give it)
+    d_min: float = 0.5  # [m] Eq. 4 collision distance to the nearest lidar return
+    goal_reward: float = 10.0  # [-] Eq. 4 reward at the goal
+    collision_penalty: float = 10.0  # [-] Eq. 4 penalty on collision
+    attitude_penalty: float = 10.0  # [-] Eq. 5 penalty past θ_max or φ_max
+    theta_max: float = 20.0  # [deg] Eq. 5 pitch limit
+    phi_max: float = 20.0  # [deg] Eq. 5 roll limit
+    # Eq. 6, A-D for a wheeled rover (paper ref. [7]).
+    slip_a: float = 0.07  # [-] A in slip = A·exp(B·θ)
+    slip_b: float = 0.10  # [1/deg] B
+    slip_c: float = 1.32  # [deg] C in β = C·exp(D·|φ|)
+    slip_d: float = 0.16  # [1/deg] D
+    slip_source: str = "model"  # "model" (Eq. 6) or "measured" (from the physics)
+
+
+@dataclass(frozen=True)
+class RoverConfig:
+    """The Jackal-like skid-steer rover."""
+
+    length_m: float = 0.51  # [m] chassis length
+    width_m: float = 0.43  # [m] overall width (wheels included)
+    height_m: float = 0.25  # [m] overall height
+    mass_kg: float = 17.0  # [kg] total mass
+    wheel_radius_m: float = 0.098  # [m]
+    wheel_width_m: float = 0.05  # [m]
+    wheelbase_m: float = 0.262  # [m] front-rear axle distance
+    track_m: float = 0.37  # [m] left-right wheel centre distance
+    friction: float = 0.8  # [-] wheel-ground lateral/rolling friction coefficient
+    wheel_max_force_n: float = 20.0  # [N·m] velocity-motor torque limit per wheel
+    v_max: float = 1.0  # [m/s] Table 1 top linear speed
+    omega_max: float = 1.0  # [rad/s] Table 1 top angular speed
+
+
+@dataclass(frozen=True)
+class LidarConfig:
+    """2D lidar (SICK LMS100-like, paper §3.2)."""
+
+    beams: int = 180  # [-] beams per scan
+    fov_deg: float = 180.0  # [deg] scan spans [-fov/2, +fov/2]
+    range_min_m: float = 0.1  # [m]
+    range_max_m: float = 20.0  # [m]
+    stack: int = 3  # [-] scans stacked in the observation
+    mount_height_m: float = 0.3  # [m] scan plane height above the chassis origin
+    mount_forward_m: float = 0.12  # [m] sensor offset ahead of the chassis origin
+
+
+@dataclass(frozen=True)
+class DepthConfig:
+    """Kinect-v1-like depth camera (paper §3.2)."""
+
+    width: int = 80  # [px]
+    height: int = 80  # [px]
+    hfov_deg: float = 57.0  # [deg] horizontal field of view
+    vfov_deg: float = 43.0  # [deg] vertical field of view
+    range_min_m: float = 0.1  # [m]
+    range_max_m: float = 10.0  # [m]
+    stack: int = 4  # [-] frames stacked in the observation
+    tilt_deg: float = 20.0  # [deg] downward tilt of the optical axis
+    mount_height_m: float = 0.25  # [m] above the chassis origin
+    mount_forward_m: float = 0.25  # [m] ahead of the chassis origin (front of the rover)
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """One curriculum stage: terrain, task, reward, rover, sensors and simulation."""
+
+    name: str = "default"  # stage key
+    description: str = ""  # one line shown in the viewer and CLI
+    terrain: TerrainConfig = field(default_factory=TerrainConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    rover: RoverConfig = field(default_factory=RoverConfig)
+    lidar: LidarConfig = field(default_factory=LidarConfig)
+    depth: DepthConfig = field(default_factory=DepthConfig)
+    goal_distance_m: float = 20.0  # [m] start-goal distance (paper §5.1)
+    start_radius_m: float = 5.0  # [m] start within this radius of the map origin
+    map_margin_m: float = 2.0  # [m] start and goal keep this far from the map edge
+    max_steps: int = 100  # [-] T, control steps before truncation (Table 2)
+    control_dt: float = 0.2  # [s] each action is held this long (5 Hz, paper §3.2)
+    physics_dt: float = 1.0 / 240.0  # [s] PyBullet step in physics mode
+    gravity: float = 1.62  # [m/s²] lunar surface gravity
+    mode: str = "kinematic"  # "kinematic" (Eq. 2) or "physics" (PyBullet contact)
+    max_spawn_slope_deg: float = 12.0  # [deg] start and goal must sit on gentler ground
+    new_map_each_reset: bool = False  # draw a fresh procedural map on every reset
+
+
+def _field_names(cls: type) -> list[str]:
+    return [f.name for f in fields(cls)]
+
+
+def merge_overrides(base: Any, overrides: Mapping[str, Any], where: str = "") -> Any:
+    """Return a copy of dataclass ``base`` with ``overrides`` applied, recursively.
+
+    Raises:
+        ConfigError: on an unknown key (naming the valid ones) or a value of the wrong type.
+    """
+    if not isinstance(overrides, Mapping):
+        raise ConfigError(
+            f"{where or 'config'}: expected a mapping of settings, got {type(overrides).__name__}"
+        )
+    changes: dict[str, Any] = {}
+    valid = _field_names(type(base))
+    for key, value in overrides.items():
+        path = f"{where}.{key}" if where else str(key)
+        if key not in valid:
+            raise ConfigError(
+                f"unknown setting '{path}'; valid keys here are: {', '.join(valid)}"
+            )
+        current = getattr(base, key)
+        if is_dataclass(current):
+            changes[key] = merge_overrides(current, value, path)
+        else:
+            changes[key] = _coerce(current, value, path)
+    return dataclasses.replace(base, **changes)
+
+
+def _coerce(current: Any, value: Any, path: str) -> Any:
+    if isinstance(current, bool):
+        if not isinstance(value, bool):
+            raise ConfigError(f"setting '{path}' must be true or false, got {value!r}")
+        return value
+    if isinstance(current, int):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"setting '{path}' must be an integer, got {value!r}")
+        return value
+    if isinstance(current, float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"setting '{path}' must be a number, got {value!r}")
+        if not math.isfinite(float(value)):
+            raise ConfigError(f"setting '{path}' must be finite, got {value!r}")
+        return float(value)
+    if isinstance(current, str):
+        if not isinstance(value, str):
+            raise ConfigError(f"setting '{path}' must be a string, got {value!r}")
+        return value
+    return value
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    """Plain nested dict of a config (for YAML/JSON next to checkpoints)."""
+    return dataclasses.asdict(cfg)
+
+
+def validate(cfg: EnvConfig) -> EnvConfig:
+    """Check cross-field constraints of a resolved stage; returns ``cfg``.
+
+    Raises:
+        ConfigError: naming the setting and the fix.
+    """
+    t = cfg.terrain
+    if t.source not in ("procedural", "dem"):
+        raise ConfigError(f"terrain.source must be 'procedural' or 'dem', got {t.source!r}")
+    if cfg.mode not in ("kinematic", "physics"):
+        raise ConfigError(f"mode must be 'kinematic' or 'physics', got {cfg.mode!r}")
+    if cfg.reward.slip_source not in ("model", "measured"):
+        raise ConfigError(
+            f"reward.slip_source must be 'model' or 'measured', got {cfg.reward.slip_source!r}"
+        )
+    for name in ("size_m", "cell_m"):
+        if getattr(t, name) <= 0:
+            raise ConfigError(f"terrain.{name} must be positive, got {getattr(t, name)}")
+    if cfg.max_steps < 1:
+        raise ConfigError(f"max_steps must be at least 1, got {cfg.max_steps}")
+    if cfg.goal_distance_m <= 0:
+        raise ConfigError(f"goal_distance_m must be positive, got {cfg.goal_distance_m}")
+    return cfg
