@@ -75,9 +75,10 @@ class TerrainConfig:
     rocks: RockConfig = field(default_factory=RockConfig)
     # Real DEM: read from this file; when it is empty or absent, a procedural map with
     # the same recipe is made instead and labelled as procedural.
-    dem_path: str = ""  # path to a GeoTIFF / PDS3 .IMG / ISIS3 .cub / .npy DEM
+    dem_path: str = ""  # GeoTIFF / PDS3 .IMG / ISIS3 .cub / .npy path, or a file name in the DEM cache
     dem_vertical_scale: float = 1.0  # [-] heights are multiplied by this ("scaled down")
     dem_horizontal_scale: float = 1.0  # [-] the DEM's cell size is multiplied by this
+    dem_fallback: bool = True  # DEM file missing: use the procedural recipe, labelled procedural
     dem_add_detail: bool = True  # add procedural small craters/roughness/rocks on a resampled DEM
     memory_budget_mb: float = 512.0  # [MB] refuse maps whose float32 grid would exceed this
 

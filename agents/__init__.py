@@ -1,0 +1,1 @@
+"""Agents: PPO/DQN networks and training, the A* baseline, evaluation."""

@@ -1,0 +1,1 @@
+"""The lunar-demo CLI (Typer) and browser viewer (Viser)."""

@@ -1,0 +1,99 @@
+"""Curriculum stages (paper §4.5, Table 2) as data files, and the loader that reads them.
+
+Each ``<stage>.yaml`` beside this file holds overrides of :class:`lunar_env.config.EnvConfig`
+only. An optional ``small:`` section holds further overrides for the stage's small
+variant (a few tens of metres), used by tests and quick classroom demos.
+"""
+
+from __future__ import annotations
+
+from importlib import resources
+from pathlib import Path
+from typing import Any, Mapping
+
+import yaml
+
+from lunar_env.config import ConfigError, EnvConfig, merge_overrides, validate
+
+#: Training stages in curriculum order, then the generalisation test scenes (Figure 10).
+TRAIN_STAGES = ("scene1", "scene2", "scene3")
+TEST_STAGES = ("test1", "test2", "test3", "test4", "test5")
+STAGES = TRAIN_STAGES + TEST_STAGES
+
+
+def _stage_text(name: str) -> str:
+    return resources.files(__package__).joinpath(f"{name}.yaml").read_text(encoding="utf-8")
+
+
+def stage_names() -> list[str]:
+    """Every stage shipped with the package, curriculum order first."""
+    found = {
+        p.name[: -len(".yaml")]
+        for p in resources.files(__package__).iterdir()
+        if p.name.endswith(".yaml")
+    }
+    return [s for s in STAGES if s in found] + sorted(found - set(STAGES))
+
+
+def _parse(text: str, where: str) -> dict[str, Any]:
+    try:
+        data = yaml.safe_load(text) or {}
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{where} is not valid YAML: {exc}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where} must hold a mapping of settings, got {type(data).__name__}")
+    return data
+
+
+def resolve(
+    data: Mapping[str, Any],
+    name: str,
+    *,
+    small: bool = False,
+    overrides: Mapping[str, Any] | None = None,
+) -> EnvConfig:
+    """Merge a stage's override mapping (plus ``small`` and user overrides) into the defaults."""
+    data = dict(data)
+    small_part = data.pop("small", None) or {}
+    cfg = merge_overrides(EnvConfig(name=name), data)
+    if small:
+        cfg = merge_overrides(cfg, small_part, "small")
+        cfg = merge_overrides(cfg, {"name": f"{name}-small"})
+    if overrides:
+        cfg = merge_overrides(cfg, overrides)
+    return validate(cfg)
+
+
+def load_stage(
+    name: str,
+    *,
+    small: bool = False,
+    overrides: Mapping[str, Any] | None = None,
+) -> EnvConfig:
+    """The resolved configuration of a shipped stage.
+
+    Args:
+        name: a stage key (``scene1`` … ``scene3``, ``test1`` … ``test5``), or a path to a
+            YAML file of overrides.
+        small: return the stage's small variant.
+        overrides: further nested overrides, e.g. ``{"reward": {"alpha_s": 0.0}}``.
+
+    Raises:
+        ConfigError: unknown stage (listing the valid ones) or unknown setting.
+    """
+    if name.endswith((".yaml", ".yml")):
+        path = Path(name)
+        if not path.is_file():
+            raise ConfigError(f"stage file {path} does not exist")
+        return resolve(_parse(path.read_text(encoding="utf-8"), str(path)), path.stem, small=small, overrides=overrides)
+    valid = stage_names()
+    if name not in valid:
+        raise ConfigError(f"unknown stage '{name}'; valid stages are: {', '.join(valid)}")
+    return resolve(_parse(_stage_text(name), f"curricula/{name}.yaml"), name, small=small, overrides=overrides)
+
+
+def stage_overrides(name: str) -> dict[str, Any]:
+    """The raw override mapping of a shipped stage (for display)."""
+    if name not in stage_names():
+        raise ConfigError(f"unknown stage '{name}'; valid stages are: {', '.join(stage_names())}")
+    return _parse(_stage_text(name), f"curricula/{name}.yaml")

@@ -1,0 +1,24 @@
+# Paper §5.3 / Figure 10, test3: boulder field around fresh craters. Start and goal more than 500 m apart; T = 3000; α_s = 1.
+description: "test3: boulder field around fresh craters (paper Figure 10 style), goal 520 m away"
+goal_distance_m: 520.0
+max_steps: 3000
+reward:
+  alpha_s: 1.0
+terrain:
+  size_m: 1200.0
+  cell_m: 0.5
+  fbm_amplitude_m: 0.03
+  relief_amplitude_m: 3.0
+  relief_wavelength_m: 250.0
+  craters: {density_scale: 1.0, d_min: 4.0, d_max: 120.0, degradation_max: 0.2}
+  rocks: {density_scale: 3.0, d_min: 0.5, d_max: 2.0}
+small:
+  goal_distance_m: 18.0
+  max_steps: 150
+  terrain:
+    size_m: 48.0
+    cell_m: 0.25
+    relief_amplitude_m: 0.5
+    relief_wavelength_m: 30.0
+    craters: {d_min: 2.0, d_max: 10.0}
+    rocks: {d_min: 0.25}

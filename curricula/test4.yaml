@@ -1,0 +1,23 @@
+# Paper §5.3 / Figure 10, test4: rolling hills and valleys. Start and goal more than 500 m apart; T = 3000; α_s = 1.
+description: "test4: rolling hills and valleys (paper Figure 10 style), goal 520 m away"
+goal_distance_m: 520.0
+max_steps: 3000
+reward:
+  alpha_s: 1.0
+terrain:
+  size_m: 1200.0
+  cell_m: 0.5
+  fbm_amplitude_m: 0.03
+  relief_amplitude_m: 14.0
+  relief_wavelength_m: 350.0
+  craters: {density_scale: 0.7, d_min: 4.0, d_max: 200.0}
+  rocks: {density_scale: 0.7, d_min: 0.5, d_max: 1.5}
+small:
+  goal_distance_m: 18.0
+  max_steps: 150
+  terrain:
+    size_m: 48.0
+    cell_m: 0.25
+    relief_amplitude_m: 1.5
+    relief_wavelength_m: 35.0
+    craters: {d_min: 2.0, d_max: 10.0}

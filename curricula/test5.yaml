@@ -1,0 +1,25 @@
+# Paper §5.3 / Figure 10, test5: rough ejecta blanket. Start and goal more than 500 m apart; T = 3000; α_s = 1.
+description: "test5: rough ejecta blanket (paper Figure 10 style), goal 520 m away"
+goal_distance_m: 520.0
+max_steps: 3000
+reward:
+  alpha_s: 1.0
+terrain:
+  size_m: 1200.0
+  cell_m: 0.5
+  fbm_amplitude_m: 0.08
+  hurst: 0.6
+  relief_amplitude_m: 5.0
+  relief_wavelength_m: 200.0
+  craters: {density_scale: 1.2, d_min: 4.0, d_max: 200.0}
+  rocks: {density_scale: 2.0, d_min: 0.5, d_max: 2.0}
+small:
+  goal_distance_m: 18.0
+  max_steps: 150
+  terrain:
+    size_m: 48.0
+    cell_m: 0.25
+    fbm_amplitude_m: 0.05
+    relief_amplitude_m: 0.8
+    relief_wavelength_m: 30.0
+    craters: {d_min: 2.0, d_max: 12.0}
