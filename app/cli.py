@@ -135,6 +135,32 @@ def terrain_fetch(
     _emit({"url": target, "path": str(path)}, as_json, str(path))
 
 
+# ------------------------------------------------------------------------ bench
+@app.command()
+def bench(
+    stages: str = typer.Option("scene1,scene2,scene3", help="Comma-separated stages."),
+    modes: str = typer.Option("physics,kinematic", help="Comma-separated dynamics modes."),
+    steps: int = typer.Option(1000, min=10, help="Timed control steps per case."),
+    subproc: bool = typer.Option(True, help="Also measure SubprocVecEnv on all cores."),
+    small: bool = typer.Option(False, help="Use the stages' small variants."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
+) -> None:
+    """Control steps per second per mode and stage, cost of each part, memory, reset times."""
+    from curricula import stage_names
+    from lunar_env.bench import format_table, run_bench
+
+    st = [s.strip() for s in stages.split(",") if s.strip()]
+    md = [m.strip() for m in modes.split(",") if m.strip()]
+    bad = [s for s in st if s not in stage_names()]
+    if bad:
+        raise UserError(f"unknown stage(s) {', '.join(bad)}; valid stages are: {', '.join(stage_names())}")
+    bad = [m for m in md if m not in ("physics", "kinematic")]
+    if bad:
+        raise UserError(f"unknown mode(s) {', '.join(bad)}; use physics and/or kinematic")
+    report = run_bench(st, md, steps=steps, subproc=subproc, small=small, log=_log)
+    _emit(report, as_json, format_table(report))
+
+
 def main() -> None:
     """Entry point: maps user errors to exit 2 and internal errors to exit 1."""
     try:
@@ -148,11 +174,10 @@ def main() -> None:
         _log("interrupted")
         raise SystemExit(130)
     except Exception as exc:  # noqa: BLE001 - the one place errors become exit codes
-        import click
-
-        if isinstance(exc, click.exceptions.ClickException):
+        # Typer's own usage errors (bad option, missing argument) know how to show themselves.
+        if isinstance(exc, typer.TyperException) and hasattr(exc, "show"):
             exc.show()
-            raise SystemExit(exc.exit_code)
+            raise SystemExit(getattr(exc, "exit_code", 2))
         if isinstance(exc, _user_errors()):
             _log(f"error: {exc}")
             raise SystemExit(2)

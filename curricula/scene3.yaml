@@ -16,9 +16,9 @@ terrain:
   cell_m: 0.5
   fbm_amplitude_m: 0.04
   fbm_max_wavelength_m: 100.0
-  relief_amplitude_m: 6.0
-  relief_wavelength_m: 300.0
-  craters: {density_scale: 1.0, d_min: 4.0, d_max: 250.0}
+  relief_amplitude_m: 3.0
+  relief_wavelength_m: 500.0
+  craters: {density_scale: 0.6, d_min: 4.0, d_max: 250.0}
   rocks: {density_scale: 1.0, d_min: 0.5, d_max: 2.0}
 small:
   goal_distance_m: 18.0

@@ -8,9 +8,9 @@ terrain:
   size_m: 1200.0
   cell_m: 0.5
   fbm_amplitude_m: 0.02
-  relief_amplitude_m: 2.0
-  relief_wavelength_m: 400.0
-  craters: {density_scale: 0.5, d_min: 4.0, d_max: 150.0}
+  relief_amplitude_m: 1.5
+  relief_wavelength_m: 500.0
+  craters: {density_scale: 0.4, d_min: 4.0, d_max: 150.0}
   rocks: {density_scale: 0.5, d_min: 0.5, d_max: 1.5}
 small:
   goal_distance_m: 18.0

@@ -8,9 +8,9 @@ terrain:
   size_m: 1200.0
   cell_m: 0.5
   fbm_amplitude_m: 0.05
-  relief_amplitude_m: 8.0
-  relief_wavelength_m: 300.0
-  craters: {density_scale: 1.5, d_min: 4.0, d_max: 300.0}
+  relief_amplitude_m: 4.0
+  relief_wavelength_m: 500.0
+  craters: {density_scale: 1.0, d_min: 4.0, d_max: 300.0}
   rocks: {density_scale: 1.0, d_min: 0.5, d_max: 2.0}
 small:
   goal_distance_m: 18.0

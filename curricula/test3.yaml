@@ -8,9 +8,9 @@ terrain:
   size_m: 1200.0
   cell_m: 0.5
   fbm_amplitude_m: 0.03
-  relief_amplitude_m: 3.0
-  relief_wavelength_m: 250.0
-  craters: {density_scale: 1.0, d_min: 4.0, d_max: 120.0, degradation_max: 0.2}
+  relief_amplitude_m: 2.0
+  relief_wavelength_m: 400.0
+  craters: {density_scale: 0.6, d_min: 4.0, d_max: 120.0, degradation_max: 0.2}
   rocks: {density_scale: 3.0, d_min: 0.5, d_max: 2.0}
 small:
   goal_distance_m: 18.0

@@ -9,9 +9,9 @@ terrain:
   cell_m: 0.5
   fbm_amplitude_m: 0.08
   hurst: 0.6
-  relief_amplitude_m: 5.0
-  relief_wavelength_m: 200.0
-  craters: {density_scale: 1.2, d_min: 4.0, d_max: 200.0}
+  relief_amplitude_m: 3.0
+  relief_wavelength_m: 400.0
+  craters: {density_scale: 0.8, d_min: 4.0, d_max: 200.0}
   rocks: {density_scale: 2.0, d_min: 0.5, d_max: 2.0}
 small:
   goal_distance_m: 18.0

@@ -69,3 +69,46 @@ def render_preview(
     plt.close(fig)
     tmp.replace(out)
     return out
+
+
+def topdown_image(hm: HeightMap, path_xy: np.ndarray, goal_xy: np.ndarray, state=None, size: int = 400) -> np.ndarray:
+    """A top-down RGB image (size × size, uint8) of the map with the path, goal and rover.
+
+    Used by ``LunarRoverEnv.render()``; cheap (numpy only). North (+y) is up.
+    """
+    from .terrain import colormap
+
+    step = max(1, int(np.ceil(max(hm.shape) / size)))
+    shade = hillshade(hm)[::step, ::step]
+    slope = hm.slope_deg()[::step, ::step]
+    rgb = colormap(slope / 30.0)[..., :3].astype(np.float32) * (0.35 + 0.65 * shade[..., None])
+    img = np.ascontiguousarray(rgb[::-1].astype(np.uint8))  # row 0 = top = max y
+    h, w = img.shape[:2]
+    x0, _, _, y1 = hm.extent
+    px = hm.cell * step
+
+    def to_px(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        xy = np.atleast_2d(xy)
+        c = np.clip(np.rint((xy[:, 0] - x0) / px).astype(int), 0, w - 1)
+        r = np.clip(np.rint((y1 - xy[:, 1]) / px).astype(int), 0, h - 1)
+        return r, c
+
+    def dot(xy, colour, radius) -> None:
+        r, c = to_px(np.asarray(xy)[:2])
+        rr, cc = np.ogrid[:h, :w]
+        img[(rr - r[0]) ** 2 + (cc - c[0]) ** 2 <= radius**2] = colour
+
+    if len(path_xy) > 1:  # dense samples along each segment make a line
+        p = np.asarray(path_xy, np.float64)
+        seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
+        n = np.maximum(1, np.ceil(seg / (px / 2)).astype(int))
+        pts = np.concatenate([np.linspace(a, b, k, endpoint=False) for a, b, k in zip(p[:-1], p[1:], n)] + [p[-1:]])
+        r, c = to_px(pts)
+        img[r, c] = (40, 120, 255)
+    rad = max(2, size // 100)
+    dot(goal_xy, (255, 40, 200), rad + 1)
+    if state is not None:
+        dot(state.position[:2], (255, 255, 255), rad)
+        tip = state.position[:2] + 2.5 * rad * px * np.array([np.cos(state.yaw), np.sin(state.yaw)])
+        dot(tip, (20, 20, 20), max(1, rad // 2))
+    return img

@@ -1,0 +1,713 @@
+"""Seeded procedural lunar terrain: relief, craters, fBm roughness and rocks.
+
+:func:`generate` builds a whole map from a :class:`~lunar_env.config.TerrainConfig`
+recipe; :func:`add_detail` puts the rover-scale part of the same recipe (small
+craters, roughness, rocks) on top of a real DEM resampled to rover scale.
+
+Layers, in the order they are laid down, and the law behind each default:
+
+1. Large-scale relief: Gaussian-spectrum noise (hills and swales), optional.
+2. Craters from a cumulative size-frequency distribution (SFD)
+   N(>D) = density_scale·k·D^-b per m² (Trask 1966 equilibrium: k = 10^-1.1 ≈ 0.079,
+   b = 2), each a fresh-crater radial profile (flat floor, bowl, raised rim, outer
+   flank; after Fassett & Thomson 2014) with depth/diameter ≈ 0.11 (Stopar et al.
+   2017) and rim height ≈ 0.036·D (Pike 1977), made shallower by a random
+   degradation that grows with age. Stamped oldest first.
+3. fBm roughness by spectral synthesis, power spectrum ∝ k^-(2H+2) (Hurst H; lunar
+   metre-scale H ≈ 0.7-0.9, Rosenburg et al. 2011).
+4. Rocks from the rock SFD N(>D) = density_scale·k·D^-b (k = 0.0003, b = 2.482, the
+   power law in :class:`~lunar_env.config.RockConfig`), baked in as half-ellipsoids.
+
+Randomness: one :class:`numpy.random.SeedSequence` per map, spawned into one
+independent stream per layer, so the same seed always gives the same map, and
+switching one layer off (say ``rocks.density_scale = 0``) leaves the other layers'
+draws as they were — a what-if changes only what it names.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.fft
+
+from .config import CraterConfig, RockConfig, TerrainConfig
+from .terrain import HeightMap, Provenance, TerrainError, check_memory
+
+__all__ = [
+    "Craters",
+    "Rocks",
+    "add_detail",
+    "crater_profile",
+    "draw_craters",
+    "draw_rocks",
+    "expected_count",
+    "fbm",
+    "generate",
+    "relief",
+    "sample_power_law",
+    "stamp_crater",
+    "stamp_craters",
+    "stamp_rocks",
+]
+
+Extent = tuple[float, float, float, float]  # [m] (xmin, xmax, ymin, ymax) of a map window
+
+# A crater needs several pixels across before a DEM resolves its bowl; craters up to
+# this many native DEM pixels are the ones add_detail supplies (larger ones are in
+# the data already).
+DETAIL_MAX_NATIVE_CELLS = 4.0  # [px]
+# The pre-impact surface under a crater is read on this rim annulus [r/R].
+_BASE_ANNULUS = (0.75, 1.25)
+# Above this many expected craters or rocks, the per-crater loop would take minutes
+# (and the rock stamps gigabytes): refuse with the fix rather than appear to hang.
+_MAX_OBJECTS = 2_000_000
+# Layer streams of the seed's SeedSequence, fixed so each layer's draws never depend
+# on the others' settings.
+_STREAM_RELIEF, _STREAM_FBM, _STREAM_CRATERS, _STREAM_ROCKS = range(4)
+
+
+# ---------------------------------------------------------------------------- SFD
+def expected_count(k: float, b: float, d_min: float, d_max: float, area: float) -> float:
+    """Expected number of objects with d_min ≤ D ≤ d_max under N(>D) = k·D^-b.
+
+    Args:
+        k: SFD coefficient [objects per m² with D > 1 m] (density_scale already applied).
+        b: SFD slope [-], > 0.
+        d_min: smallest diameter [m], > 0.
+        d_max: largest diameter [m], ≥ d_min.
+        area: area counted over [m²].
+
+    Returns:
+        area·k·(d_min^-b − d_max^-b).
+    """
+    if d_max <= d_min or k <= 0 or area <= 0:
+        return 0.0
+    return float(area * k * (d_min ** (-b) - d_max ** (-b)))
+
+
+def sample_power_law(rng: np.random.Generator, n: int, d_min: float, d_max: float, b: float) -> np.ndarray:
+    """Draw ``n`` diameters [m] from the cumulative power law N(>D) ∝ D^-b on [d_min, d_max].
+
+    Inverse-CDF sampling of the truncated law: with CDF
+    F(D) = (d_min^-b − D^-b) / (d_min^-b − d_max^-b), a uniform u gives
+    D = (d_min^-b − u·(d_min^-b − d_max^-b))^(-1/b).
+
+    Args:
+        rng: the random generator to draw from.
+        n: how many diameters.
+        d_min: lower truncation [m], > 0.
+        d_max: upper truncation [m], > d_min.
+        b: cumulative slope [-], > 0.
+
+    Returns:
+        float64 array of shape (n,), every value in [d_min, d_max].
+    """
+    if not (d_min > 0 and d_max > d_min):
+        raise TerrainError(f"power-law diameters need 0 < d_min < d_max, got d_min={d_min}, d_max={d_max}")
+    if not b > 0:
+        raise TerrainError(f"power-law slope b must be positive, got {b}")
+    lo, hi = d_min ** (-b), d_max ** (-b)
+    u = rng.random(int(n))
+    d = (lo - u * (lo - hi)) ** (-1.0 / b)
+    return np.clip(d, d_min, d_max)  # rounding can step a hair outside
+
+
+def _check_sfd(what: str, d_min: float, d_max: float, b: float, scale: float) -> None:
+    if scale < 0:
+        raise TerrainError(f"terrain.{what}.density_scale must be ≥ 0 (0 disables {what}), got {scale}")
+    if scale == 0:
+        return
+    if not (d_min > 0 and d_max > d_min):
+        raise TerrainError(
+            f"terrain.{what} needs 0 < d_min < d_max, got d_min={d_min}, d_max={d_max}; "
+            f"set density_scale: 0 to switch {what} off"
+        )
+    if not b > 0:
+        raise TerrainError(f"terrain.{what}.exponent must be positive, got {b}")
+
+
+def _poisson_count(rng: np.random.Generator, mean: float, what: str, fix: str) -> int:
+    if mean > _MAX_OBJECTS:
+        raise TerrainError(
+            f"the recipe would draw about {mean:.3g} {what} (limit {_MAX_OBJECTS:.0e}); {fix}"
+        )
+    return int(rng.poisson(mean)) if mean > 0 else 0
+
+
+def _box_distance(x: np.ndarray, y: np.ndarray, extent: Extent) -> np.ndarray:
+    """Distance [m] from points to the rectangle ``extent`` (0 inside)."""
+    xmin, xmax, ymin, ymax = extent
+    dx = np.maximum(np.maximum(xmin - x, x - xmax), 0.0)
+    dy = np.maximum(np.maximum(ymin - y, y - ymax), 0.0)
+    return np.hypot(dx, dy)
+
+
+# ------------------------------------------------------------------------ craters
+@dataclass(frozen=True)
+class Craters:
+    """A crater population, one entry per crater, ordered oldest first."""
+
+    x: np.ndarray  # [m] world x of the centre
+    y: np.ndarray  # [m] world y of the centre
+    diameter: np.ndarray  # [m] rim-to-rim diameter D
+    depth: np.ndarray  # [m] floor depth below the pre-impact surface (after degradation)
+    rim: np.ndarray  # [m] rim height above the pre-impact surface (after degradation)
+    age: np.ndarray  # [-] relative age in [0, 1], 1 = oldest
+    degradation: np.ndarray  # [-] fraction of depth and rim lost, in [0, degradation_max]
+
+    def __len__(self) -> int:
+        return int(self.diameter.size)
+
+
+def draw_craters(cfg: CraterConfig, rng: np.random.Generator, extent: Extent) -> Craters:
+    """Draw the craters that reach into ``extent`` = (xmin, xmax, ymin, ymax) [m].
+
+    Centres are uniform (a Poisson process) over the extent grown by the largest
+    crater's reach (flank_extent·R), then only craters whose own reach touches the
+    extent are kept. That is the exact Poisson process seen through the map window:
+    the edges get their share of craters centred just outside, with no bias toward
+    big craters at the edge.
+
+    Args:
+        cfg: the crater recipe.
+        rng: the generator for this layer.
+        extent: the map window [m].
+
+    Returns:
+        The kept craters, oldest first (the stamping order).
+    """
+    _check_sfd("craters", cfg.d_min, cfg.d_max, cfg.exponent, cfg.density_scale)
+    if not (0.0 <= cfg.floor_ratio < 1.0):
+        raise TerrainError(f"terrain.craters.floor_ratio must be in [0, 1), got {cfg.floor_ratio}")
+    if cfg.flank_extent < 1.0:
+        raise TerrainError(f"terrain.craters.flank_extent must be ≥ 1 crater radius, got {cfg.flank_extent}")
+    if not (0.0 <= cfg.degradation_max <= 1.0):
+        raise TerrainError(f"terrain.craters.degradation_max must be in [0, 1], got {cfg.degradation_max}")
+    xmin, xmax, ymin, ymax = extent
+    margin = cfg.flank_extent * cfg.d_max / 2.0
+    wx, wy = xmax - xmin + 2 * margin, ymax - ymin + 2 * margin
+    # Trask (1966) equilibrium by default: k = 10^-1.1 ≈ 0.079 per m², b = 2 (D in m).
+    k = cfg.density_scale * cfg.density_k
+    mean = expected_count(k, cfg.exponent, cfg.d_min, cfg.d_max, wx * wy) if cfg.density_scale > 0 else 0.0
+    n = _poisson_count(rng, mean, "craters", "raise terrain.craters.d_min or lower density_scale")
+    # Always draw the same fields in the same order, so a seed's crater field is one
+    # reproducible sequence whatever n is.
+    d = sample_power_law(rng, n, cfg.d_min, cfg.d_max, cfg.exponent) if n else np.zeros(0)
+    x = xmin - margin + rng.random(n) * wx
+    y = ymin - margin + rng.random(n) * wy
+    jitter = rng.uniform(-cfg.depth_ratio_jitter, cfg.depth_ratio_jitter, n)
+    age = rng.random(n)
+    keep = _box_distance(x, y, extent) < cfg.flank_extent * d / 2.0
+    d, x, y, jitter, age = d[keep], x[keep], y[keep], jitter[keep], age[keep]
+    # Older craters have had longer to diffuse: degradation grows with age, so the
+    # craters stamped first (and overprinted most) are also the shallowest.
+    degradation = cfg.degradation_max * age
+    fresh = 1.0 - degradation
+    # Fresh depth/diameter ≈ 0.10-0.13 for rover-scale craters (Stopar et al. 2017) and
+    # rim height ≈ 0.036·D (Pike 1977), both scaled down together as the crater degrades.
+    depth = np.maximum(cfg.depth_ratio + jitter, 0.0) * d * fresh
+    rim = cfg.rim_ratio * d * fresh
+    order = np.argsort(-age, kind="stable")
+    return Craters(x[order], y[order], d[order], depth[order], rim[order], age[order], degradation[order])
+
+
+def _unit(a: np.ndarray) -> np.ndarray:
+    """Clip to [0, 1] (np.minimum/np.maximum: np.clip's overhead shows across thousands of craters)."""
+    return np.minimum(np.maximum(a, 0.0), 1.0)
+
+
+def crater_profile(
+    r_over_R: np.ndarray | float,
+    depth: float,
+    rim: float,
+    floor_ratio: float,
+    flank_exponent: float,
+    flank_extent: float,
+) -> np.ndarray:
+    """Height [m] of a fresh crater relative to the pre-impact surface, by radius.
+
+    The shape follows the fresh simple-crater profile of Fassett & Thomson (2014):
+
+    * floor, r ≤ f (f = floor_ratio): flat at −depth;
+    * wall, f < r ≤ 1: a parabolic bowl −depth + (depth + rim)·s², s = (r − f)/(1 − f),
+      tangent to the floor (no kink at its edge) and steepest at the rim crest;
+    * flank, 1 < r < e (e = flank_extent): rim·r^-n (n = flank_exponent), times a
+      cosine taper over the outer half of the flank so it meets 0 at r = e with zero
+      slope (no step where the crater's window ends);
+    * beyond e: 0.
+
+    The profile is continuous everywhere (value rim at r = 1 from both sides) and
+    smooth except at the rim crest, which is sharp as on a fresh crater.
+
+    Args:
+        r_over_R: radius from the centre in crater radii (array or scalar).
+        depth: floor depth below the pre-impact surface [m] (≥ 0).
+        rim: rim height above the pre-impact surface [m] (≥ 0).
+        floor_ratio: flat floor diameter / D [-], in [0, 1).
+        flank_exponent: power-law decay of the flank [-].
+        flank_extent: where the flank ends [R], ≥ 1.
+
+    Returns:
+        Heights [m], same shape as ``r_over_R`` (float32 for float32 input).
+    """
+    r = np.asarray(r_over_R)
+    if not np.issubdtype(r.dtype, np.floating):
+        r = r.astype(np.float64)
+    one = r.dtype.type(1.0)
+    f = r.dtype.type(floor_ratio)
+    # Wall (and floor, where s clips to 0); for r > 1, s clips to 1.
+    s = _unit((r - f) / (one - f))
+    wall = r.dtype.type(depth + rim) * (s * s) - r.dtype.type(depth)
+    # Flank: evaluated with r clipped into [1, e] so the power stays finite at r = 0.
+    e = max(float(flank_extent), 1.0)
+    rr = np.minimum(np.maximum(r, one), r.dtype.type(e))
+    flank = r.dtype.type(rim) * rr ** r.dtype.type(-flank_exponent)
+    if e > 1.0:
+        r_taper = 0.5 * (1.0 + e)
+        t = _unit((rr - r.dtype.type(r_taper)) / r.dtype.type(e - r_taper))
+        flank = flank * (r.dtype.type(0.5) + r.dtype.type(0.5) * np.cos(r.dtype.type(math.pi) * t))
+    flank = np.where(r < e, flank, r.dtype.type(0.0))
+    return np.where(r <= one, wall, flank)
+
+
+def stamp_crater(
+    heights: np.ndarray,
+    cell: float,
+    origin: tuple[float, float],
+    x: float,
+    y: float,
+    diameter: float,
+    depth: float,
+    rim: float,
+    floor_ratio: float,
+    flank_exponent: float,
+    flank_extent: float,
+) -> None:
+    """Stamp one crater into ``heights`` in place, on its bounding window only.
+
+    Superposition (why it is not a plain sum): an impact excavates what was there,
+    so the new crater's cavity replaces the old surface rather than adding to it,
+    while its ejecta flank is laid on top of whatever was outside. With
+    ``base`` = mean of the existing surface on the rim annulus (the local pre-impact
+    level) and the inheritance weight w(r) = smoothstep((r − f)/(1 − f)) (0 on the
+    floor, 1 at and beyond the rim):
+
+        h_new = h_old + P(r) + (1 − w)·(base − h_old)
+
+    i.e. ``base + P`` on the floor (a clean bowl, its full depth below the local
+    surface: a young crater on an old floor sits depth_new below that floor, and a
+    crater on top of an equal one is not twice as deep), blending into
+    ``h_old + P`` up the wall, and exactly ``h_old + P`` (flank added) from the rim
+    crest outward, so the result is continuous across the rim.
+
+    Args:
+        heights: (ny, nx) float array, modified in place.
+        cell: grid spacing [m].
+        origin: world (x, y) of ``heights[0, 0]`` [m].
+        x, y: crater centre [m] (may lie outside the grid).
+        diameter: rim-to-rim diameter D [m].
+        depth, rim: floor depth and rim height [m], see :func:`crater_profile`.
+        floor_ratio, flank_exponent, flank_extent: shape, see :func:`crater_profile`.
+    """
+    R = 0.5 * float(diameter)
+    if R <= 0:
+        return
+    reach = max(float(flank_extent), 1.0) * R
+    ny, nx = heights.shape
+    i0 = max(math.ceil((x - reach - origin[0]) / cell), 0)
+    i1 = min(math.floor((x + reach - origin[0]) / cell), nx - 1)
+    j0 = max(math.ceil((y - reach - origin[1]) / cell), 0)
+    j1 = min(math.floor((y + reach - origin[1]) / cell), ny - 1)
+    if i1 < i0 or j1 < j0:
+        return
+    dt = heights.dtype.type if np.issubdtype(heights.dtype, np.floating) else np.float64
+    # Radii of the window's nodes in crater radii, from separable squared offsets.
+    u = ((origin[0] + np.arange(i0, i1 + 1) * cell - x) / R).astype(dt)
+    v = ((origin[1] + np.arange(j0, j1 + 1) * cell - y) / R).astype(dt)
+    r = np.sqrt(v[:, None] ** 2 + u[None, :] ** 2)
+    win = heights[j0 : j1 + 1, i0 : i1 + 1]
+    ring = (r >= _BASE_ANNULUS[0]) & (r <= _BASE_ANNULUS[1])
+    if ring.any():
+        base = win[ring].mean()
+    else:  # crater below a cell: read the surface at the nearest node
+        jc = min(max(round((y - origin[1]) / cell), j0), j1) - j0
+        ic = min(max(round((x - origin[0]) / cell), i0), i1) - i0
+        base = win[jc, ic]
+    profile = crater_profile(r, depth, rim, floor_ratio, flank_exponent, flank_extent)
+    f = dt(floor_ratio)
+    s = _unit((r - f) / (dt(1.0) - f))
+    keep_old = s * s * (dt(3.0) - dt(2.0) * s)  # smoothstep: 0 on the floor, 1 from the rim out
+    win += profile + (dt(1.0) - keep_old) * (dt(base) - win)
+
+
+def stamp_craters(
+    heights: np.ndarray, cell: float, origin: tuple[float, float], craters: Craters, cfg: CraterConfig
+) -> int:
+    """Stamp a crater population in place, in its order (oldest first); returns how many touched the grid."""
+    ny, nx = heights.shape
+    extent = (origin[0], origin[0] + (nx - 1) * cell, origin[1], origin[1] + (ny - 1) * cell)
+    count = 0
+    reach = cfg.flank_extent * craters.diameter / 2.0
+    touches = _box_distance(craters.x, craters.y, extent) < reach
+    for idx in np.flatnonzero(touches):
+        stamp_crater(
+            heights,
+            cell,
+            origin,
+            float(craters.x[idx]),
+            float(craters.y[idx]),
+            float(craters.diameter[idx]),
+            float(craters.depth[idx]),
+            float(craters.rim[idx]),
+            cfg.floor_ratio,
+            cfg.flank_exponent,
+            cfg.flank_extent,
+        )
+        count += 1
+    return count
+
+
+# -------------------------------------------------------------------------- rocks
+@dataclass(frozen=True)
+class Rocks:
+    """A rock population, one entry per rock."""
+
+    x: np.ndarray  # [m] world x of the centre
+    y: np.ndarray  # [m] world y of the centre
+    diameter: np.ndarray  # [m]
+    height: np.ndarray  # [m] height above the surface it sits on
+
+    def __len__(self) -> int:
+        return int(self.diameter.size)
+
+
+def draw_rocks(cfg: RockConfig, rng: np.random.Generator, extent: Extent) -> Rocks:
+    """Draw the rocks whose footprint reaches into ``extent`` = (xmin, xmax, ymin, ymax) [m].
+
+    Same scheme as :func:`draw_craters`: a Poisson number over the extent grown by the
+    largest rock's radius, uniform centres, then a cut to those that touch the window.
+    """
+    _check_sfd("rocks", cfg.d_min, cfg.d_max, cfg.exponent, cfg.density_scale)
+    xmin, xmax, ymin, ymax = extent
+    margin = cfg.d_max / 2.0
+    wx, wy = xmax - xmin + 2 * margin, ymax - ymin + 2 * margin
+    # Rock SFD power law of RockConfig by default: k = 0.0003 per m², b = 2.482 (D in m).
+    k = cfg.density_scale * cfg.density_k
+    mean = expected_count(k, cfg.exponent, cfg.d_min, cfg.d_max, wx * wy) if cfg.density_scale > 0 else 0.0
+    n = _poisson_count(rng, mean, "rocks", "raise terrain.rocks.d_min or lower density_scale")
+    d = sample_power_law(rng, n, cfg.d_min, cfg.d_max, cfg.exponent) if n else np.zeros(0)
+    x = xmin - margin + rng.random(n) * wx
+    y = ymin - margin + rng.random(n) * wy
+    keep = _box_distance(x, y, extent) < d / 2.0
+    d, x, y = d[keep], x[keep], y[keep]
+    return Rocks(x, y, d, cfg.height_ratio * d)
+
+
+def stamp_rocks(heights: np.ndarray, cell: float, origin: tuple[float, float], rocks: Rocks) -> int:
+    """Bake rocks into ``heights`` in place; returns how many touched the grid.
+
+    Each rock is a half-ellipsoid of its diameter and height, sitting on the surface
+    at its centre: h_new = max(h_old, base + bump), so on a slope it stands out
+    downhill and is partly buried uphill. Rocks rest on the terrain as it was before
+    any rock (not on each other), which makes the result independent of order and
+    lets all rocks of one window size be stamped in one vectorised step.
+
+    Centres are snapped to the nearest grid node so that the sampled peak is the
+    rock's true height even for rocks of a cell or two (a shift of at most
+    cell/√2, below the rover's scale at rover-scale cells).
+    """
+    ny, nx = heights.shape
+    n = len(rocks)
+    if n == 0:
+        return 0
+    ic = np.rint((rocks.x - origin[0]) / cell).astype(np.int64)
+    jc = np.rint((rocks.y - origin[1]) / cell).astype(np.int64)
+    base = heights[np.clip(jc, 0, ny - 1), np.clip(ic, 0, nx - 1)].astype(np.float64)
+    radius = rocks.diameter / 2.0
+    half = np.floor(radius / cell).astype(np.int64)  # window half-width in cells
+    touched = np.zeros(n, dtype=bool)
+    for w in np.unique(half):
+        sel = np.flatnonzero(half == w)
+        off = np.arange(-w, w + 1)
+        dj, di = np.meshgrid(off, off, indexing="ij")
+        dj, di = dj.ravel(), di.ravel()
+        rho2 = ((di * cell) ** 2 + (dj * cell) ** 2)[None, :] / radius[sel, None] ** 2
+        ii = ic[sel, None] + di[None, :]
+        jj = jc[sel, None] + dj[None, :]
+        ok = (rho2 < 1.0) & (ii >= 0) & (ii < nx) & (jj >= 0) & (jj < ny)
+        top = base[sel, None] + rocks.height[sel, None] * np.sqrt(np.maximum(1.0 - rho2, 0.0))
+        np.maximum.at(heights, (jj[ok], ii[ok]), top[ok].astype(heights.dtype))
+        touched[sel] = ok.any(axis=1)
+    return int(touched.sum())
+
+
+# ------------------------------------------------------------------ noise layers
+def _spectral_field(rng: np.random.Generator, n: int, cell: float, amplitude_of_k) -> np.ndarray:
+    """A real (n, n) Gaussian random field with radial amplitude spectrum ``amplitude_of_k``.
+
+    Complex white noise is shaped in the frequency domain and inverse-transformed
+    once (no forward FFT needed). The field is periodic over the n·cell domain, has
+    zero mean, and is normalised to unit standard deviation over the domain.
+    """
+    ky = scipy.fft.fftfreq(n, d=cell).astype(np.float32)
+    kx = scipy.fft.rfftfreq(n, d=cell).astype(np.float32)
+    k = np.sqrt(ky[:, None] ** 2 + kx[None, :] ** 2)
+    amp = amplitude_of_k(k).astype(np.float32)
+    amp[0, 0] = 0.0  # zero mean
+    spec = np.empty(k.shape, dtype=np.complex64)
+    spec.real = rng.standard_normal(k.shape, dtype=np.float32)
+    spec.imag = rng.standard_normal(k.shape, dtype=np.float32)
+    spec *= amp
+    field = scipy.fft.irfft2(spec, s=(n, n), workers=1)
+    std = float(field.std())
+    if std > 0:
+        field /= np.float32(std)
+    return field.astype(np.float32, copy=False)
+
+
+def fbm(
+    rng: np.random.Generator,
+    shape: tuple[int, int],
+    cell: float,
+    amplitude_m: float,
+    hurst: float,
+    max_wavelength_m: float,
+    memory_budget_mb: float = 512.0,
+) -> np.ndarray:
+    """Fractional Brownian surface [m] by spectral synthesis, shape ``shape``.
+
+    Power spectrum P(k) ∝ k^-(2H+2) (amplitude ∝ k^-(H+1)), the 2-D fBm law, with
+    wavelengths above ``max_wavelength_m`` rolled off by a Gaussian high-pass
+    1 − exp(−(k/k_min)²), k_min = 1/max_wavelength_m (k^(1−H) → 0 at k → 0, so no
+    long-wavelength tilt). Its standard deviation is ``amplitude_m`` over the
+    synthesis domain: the map itself, or a square of side max_wavelength_m (capped at
+    four map sides) when that is longer, so a small map sees the wavelengths the
+    recipe asks for rather than a periodic copy of itself.
+    """
+    ny, nx = shape
+    if amplitude_m <= 0:
+        return np.zeros(shape, np.float32)
+    if not (0.0 < hurst <= 1.5):
+        raise TerrainError(f"terrain.hurst must be in (0, 1.5] (lunar surface ≈ 0.7-0.9), got {hurst}")
+    if not max_wavelength_m > 2 * cell:
+        raise TerrainError(
+            f"terrain.fbm_max_wavelength_m ({max_wavelength_m:g} m) must exceed two cells ({2 * cell:g} m)"
+        )
+    side = max(nx, ny)
+    domain = max(side, min(int(math.ceil(max_wavelength_m / cell)) + 1, 4 * side))
+    n = scipy.fft.next_fast_len(domain, real=True)
+    need_mb = 4 * n * n * 4 / 2**20  # noise, spectrum and output: about 4 float32 n×n grids
+    if need_mb > memory_budget_mb:
+        raise TerrainError(
+            f"fBm synthesis over a {n}×{n} domain needs about {need_mb:.0f} MB, over the memory "
+            f"budget of {memory_budget_mb:g} MB; lower terrain.fbm_max_wavelength_m "
+            f"({max_wavelength_m:g} m), use a coarser cell size, or raise terrain.memory_budget_mb"
+        )
+    k_min = 1.0 / max_wavelength_m
+    expo = -(hurst + 1.0)
+
+    def amplitude(k: np.ndarray) -> np.ndarray:
+        kk = np.maximum(k, np.float32(1e-12))
+        return kk**np.float32(expo) * (np.float32(1.0) - np.exp(-((kk / np.float32(k_min)) ** 2)))
+
+    field = _spectral_field(rng, n, cell, amplitude)
+    out = field[:ny, :nx]
+    if domain == side:  # the map is the domain: make the map's own std exact
+        out = out - out.mean()
+        out = out / max(float(out.std()), 1e-30)
+    return np.ascontiguousarray(out * np.float32(amplitude_m), dtype=np.float32)
+
+
+def relief(
+    rng: np.random.Generator,
+    shape: tuple[int, int],
+    cell: float,
+    amplitude_m: float,
+    wavelength_m: float,
+) -> np.ndarray:
+    """Large smooth relief [m]: Gaussian-spectrum noise of typical wavelength ``wavelength_m``.
+
+    Power P(k) ∝ exp(−(kλ)²/2), whose radial energy k·P(k) peaks at k = 1/λ. Being
+    smooth, it is synthesised on a coarse grid (λ/8 cells) over the map plus λ on
+    every side (so the FFT's periodicity does not tie opposite edges together), and
+    interpolated bicubically onto the map. ``amplitude_m`` is its standard deviation
+    over that domain.
+    """
+    ny, nx = shape
+    if amplitude_m <= 0:
+        return np.zeros(shape, np.float32)
+    if not wavelength_m > 0:
+        raise TerrainError(f"terrain.relief_wavelength_m must be positive, got {wavelength_m}")
+    from scipy.interpolate import RectBivariateSpline
+
+    span = max(nx, ny) * cell + 2.0 * wavelength_m
+    # λ/8 resolves the spectrum; at most a quarter map side so a small map still gets
+    # a few control points, and no more than 512 coarse cells (a λ far longer than the
+    # map is a gentle tilt over it, and needs no finer grid).
+    coarse = max(min(wavelength_m / 8.0, max(nx, ny) * cell / 4.0), cell, span / 512.0)
+    n = scipy.fft.next_fast_len(int(math.ceil(span / coarse)) + 4, real=True)
+    lam = np.float32(wavelength_m)
+    field = _spectral_field(rng, n, coarse, lambda k: np.exp(-((k * lam) ** 2) / np.float32(4.0)))
+    # Map node (i, j) sits at domain coordinate wavelength_m + i*cell.
+    t = np.arange(n) * coarse
+    spline = RectBivariateSpline(t, t, field.astype(np.float64), kx=3, ky=3)
+    ys = wavelength_m + np.arange(ny) * cell
+    xs = wavelength_m + np.arange(nx) * cell
+    return (spline(ys, xs) * amplitude_m).astype(np.float32)
+
+
+# ------------------------------------------------------------------- the recipes
+def _streams(seed: int) -> list[np.random.Generator]:
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise TerrainError(f"terrain seed must be a non-negative integer, got {seed!r}")
+    return [np.random.default_rng(s) for s in np.random.SeedSequence(int(seed)).spawn(4)]
+
+
+def _crater_note(cfg: CraterConfig, d_max: float, n: int) -> str:
+    return (
+        f"craters: N(>D) = {cfg.density_scale:g}×{cfg.density_k:g}·D^-{cfg.exponent:g} /m², "
+        f"D {cfg.d_min:g}-{d_max:g} m, d/D {cfg.depth_ratio:g}±{cfg.depth_ratio_jitter:g}, "
+        f"rim {cfg.rim_ratio:g}·D, floor {cfg.floor_ratio:g}·D, flank (r/R)^-{cfg.flank_exponent:g} "
+        f"to {cfg.flank_extent:g}R, degradation ≤ {cfg.degradation_max:g}: {n} craters"
+    )
+
+
+def _rock_note(cfg: RockConfig, n: int) -> str:
+    return (
+        f"rocks: N(>D) = {cfg.density_scale:g}×{cfg.density_k:g}·D^-{cfg.exponent:g} /m², "
+        f"D {cfg.d_min:g}-{cfg.d_max:g} m, height {cfg.height_ratio:g}·D: {n} rocks"
+    )
+
+
+def _fbm_note(cfg: TerrainConfig, max_wavelength: float) -> str:
+    return f"fBm: σ {cfg.fbm_amplitude_m:g} m, H {cfg.hurst:g}, λ ≤ {max_wavelength:g} m"
+
+
+def generate(cfg: TerrainConfig, seed: int) -> HeightMap:
+    """A square procedural lunar map of side ``cfg.size_m`` at ``cfg.cell_m``, centred on (0, 0).
+
+    Layers: relief, craters (oldest first), fBm roughness, rocks. The fBm goes on
+    after the craters because it stands for the craters below d_min and the regolith
+    texture, which are on average younger than the resolved craters; laid down first,
+    every crater's cavity would erase it and leave glass-smooth floors.
+
+    Args:
+        cfg: the recipe.
+        seed: non-negative integer; the same seed gives the same map, bit for bit.
+
+    Returns:
+        The height map, with provenance kind "procedural", the seed, crater and rock
+        counts, and one note per layer.
+
+    Raises:
+        TerrainError: if the grid exceeds ``cfg.memory_budget_mb`` or a setting is invalid.
+    """
+    if not (cfg.size_m > 0 and cfg.cell_m > 0):
+        raise TerrainError(f"terrain size_m and cell_m must be positive, got {cfg.size_m} and {cfg.cell_m}")
+    n = int(round(cfg.size_m / cfg.cell_m)) + 1
+    check_memory(n, n, cfg.memory_budget_mb, f"a procedural {cfg.size_m:g} m map at {cfg.cell_m:g} m cells")
+    if n < 2:
+        raise TerrainError(f"a {cfg.size_m:g} m map at {cfg.cell_m:g} m cells has fewer than 2×2 cells")
+    rngs = _streams(seed)
+    half = (n - 1) * cfg.cell_m / 2.0
+    origin = (-half, -half)
+    extent = (-half, half, -half, half)
+    notes: list[str] = [f"procedural {cfg.size_m:g} m map at {cfg.cell_m:g} m cells, seed {seed}"]
+
+    h = relief(rngs[_STREAM_RELIEF], (n, n), cfg.cell_m, cfg.relief_amplitude_m, cfg.relief_wavelength_m)
+    if cfg.relief_amplitude_m > 0:
+        notes.append(f"relief: σ {cfg.relief_amplitude_m:g} m, λ ≈ {cfg.relief_wavelength_m:g} m")
+
+    c = cfg.craters
+    n_craters = 0
+    if c.density_scale > 0:
+        craters = draw_craters(c, rngs[_STREAM_CRATERS], extent)
+        n_craters = stamp_craters(h, cfg.cell_m, origin, craters, c)
+        notes.append(_crater_note(c, c.d_max, n_craters))
+
+    if cfg.fbm_amplitude_m > 0:
+        h += fbm(rngs[_STREAM_FBM], (n, n), cfg.cell_m, cfg.fbm_amplitude_m, cfg.hurst,
+                 cfg.fbm_max_wavelength_m, cfg.memory_budget_mb)
+        notes.append(_fbm_note(cfg, cfg.fbm_max_wavelength_m))
+
+    r = cfg.rocks
+    n_rocks = 0
+    if r.density_scale > 0:
+        rocks = draw_rocks(r, rngs[_STREAM_ROCKS], extent)
+        n_rocks = stamp_rocks(h, cfg.cell_m, origin, rocks)
+        notes.append(_rock_note(r, n_rocks))
+
+    prov = Provenance(
+        source="procedural",
+        kind="procedural",
+        resolution_m=cfg.cell_m,
+        seed=int(seed),
+        notes=tuple(notes),
+        counts={"craters": n_craters, "rocks": n_rocks},
+    )
+    return HeightMap(h, cfg.cell_m, origin, prov)
+
+
+def add_detail(hm: HeightMap, cfg: TerrainConfig, seed: int) -> HeightMap:
+    """Add rover-scale procedural detail to a real DEM resampled to rover scale.
+
+    Only what the DEM cannot resolve is added, so nothing is counted twice:
+    craters up to ``DETAIL_MAX_NATIVE_CELLS`` native pixels across
+    (d_max = min(cfg.craters.d_max, that)), fBm with wavelengths up to the same
+    scale, and rocks. The large-scale relief of the recipe is not added: the DEM is
+    the relief.
+
+    Args:
+        hm: the resampled DEM; ``hm.provenance.resolution_m`` is its native m/px
+            (when 0, the current cell size is taken as native).
+        cfg: the recipe (crater, fBm and rock settings are used).
+        seed: non-negative integer.
+
+    Returns:
+        A new map (the input is not modified) with provenance kind "real+procedural"
+        (a map that was procedural to begin with stays "procedural"), the seed, the
+        crater and rock counts with the added ones included, and a note saying what
+        was added.
+    """
+    rngs = _streams(seed)
+    native = hm.provenance.resolution_m or hm.cell
+    scale = DETAIL_MAX_NATIVE_CELLS * native
+    h = hm.heights.copy()
+    origin = hm.origin
+    extent = hm.extent
+    added: list[str] = []
+
+    c = cfg.craters
+    d_max = min(c.d_max, scale)
+    n_craters = 0
+    if c.density_scale > 0 and d_max > c.d_min:
+        small = dataclasses.replace(c, d_max=d_max)
+        craters = draw_craters(small, rngs[_STREAM_CRATERS], extent)
+        n_craters = stamp_craters(h, hm.cell, origin, craters, small)
+        added.append(_crater_note(c, d_max, n_craters))
+
+    fbm_wavelength = min(cfg.fbm_max_wavelength_m, scale)
+    if cfg.fbm_amplitude_m > 0 and fbm_wavelength > 2 * hm.cell:
+        h += fbm(rngs[_STREAM_FBM], h.shape, hm.cell, cfg.fbm_amplitude_m, cfg.hurst,
+                 fbm_wavelength, cfg.memory_budget_mb)
+        added.append(_fbm_note(cfg, fbm_wavelength))
+
+    r = cfg.rocks
+    n_rocks = 0
+    if r.density_scale > 0:
+        rocks = draw_rocks(r, rngs[_STREAM_ROCKS], extent)
+        n_rocks = stamp_rocks(h, hm.cell, origin, rocks)
+        added.append(_rock_note(r, n_rocks))
+
+    what = "; ".join(added) if added else "nothing (all detail layers off)"
+    note = f"procedural detail below the DEM's {native:g} m/px added (seed {seed}): {what}"
+    counts = dict(hm.provenance.counts)
+    counts["craters"] = counts.get("craters", 0) + n_craters
+    counts["rocks"] = counts.get("rocks", 0) + n_rocks
+    # A procedural map stays "procedural": only real data becomes "real+procedural".
+    kind = "procedural" if hm.provenance.kind == "procedural" else "real+procedural"
+    prov = hm.provenance.with_note(note, kind=kind, seed=int(seed), counts=counts)
+    return HeightMap(h, hm.cell, origin, prov)
