@@ -116,7 +116,14 @@ class RoverConfig:
     wheelbase_m: float = 0.262  # [m] front-rear axle distance
     track_m: float = 0.37  # [m] left-right wheel centre distance
     friction: float = 0.8  # [-] wheel-ground lateral/rolling friction coefficient
-    wheel_max_force_n: float = 20.0  # [N·m] velocity-motor torque limit per wheel
+    wheel_max_force_n: float = 2.0  # [N·m] velocity-motor torque limit per wheel
+    # Skid-steer wheels scrub sideways to turn, so the wheel speed difference for a yaw
+    # rate ω is ω·b with an effective track b = track_m · this (Mandow et al. 2007);
+    # calibrated in physics mode on flat ground (tests/test_rover.py).
+    skid_track_factor: float = 1.65  # [-] effective / geometric track
+    # Ramp on the forward-speed command; below the traction limit μ·g = 1.3 m/s²
+    # (μ = 0.8, lunar g) so a start does not spin the wheels or lift the nose.
+    max_accel_mps2: float = 1.0  # [m/s²] forward acceleration limit of the speed controller
     v_max: float = 1.0  # [m/s] Table 1 top linear speed
     omega_max: float = 1.0  # [rad/s] Table 1 top angular speed
 
@@ -166,7 +173,7 @@ class EnvConfig:
     map_margin_m: float = 2.0  # [m] start and goal keep this far from the map edge
     max_steps: int = 100  # [-] T, control steps before truncation (Table 2)
     control_dt: float = 0.2  # [s] each action is held this long (5 Hz, paper §3.2)
-    physics_dt: float = 1.0 / 240.0  # [s] PyBullet step in physics mode
+    physics_dt: float = 1.0 / 120.0  # [s] PyBullet step in physics mode
     gravity: float = 1.62  # [m/s²] lunar surface gravity
     mode: str = "kinematic"  # "kinematic" (Eq. 2) or "physics" (PyBullet contact)
     max_spawn_slope_deg: float = 12.0  # [deg] start and goal must sit on gentler ground

@@ -1,0 +1,477 @@
+"""``LunarRoverEnv``: the paper's MDP as a Gymnasium env (registered as ``LunarRover-v0``)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from typing import Any, Mapping, Optional
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from . import reward as rw
+from .config import ConfigError, EnvConfig, merge_overrides, validate
+from .rover import RoverState, rover_from_mode
+from .scene import build_heightmap, check_fits
+from .sensors import DepthCamera, Lidar
+from .terrain import HeightMap, TerrainError
+
+#: Table 1: action k → (v [m/s], ω [rad/s]).
+ACTIONS: tuple[tuple[float, float], ...] = tuple(
+    (1.0 if k < 5 else 0.5, (1.0, 0.5, 0.0, -0.5, -1.0)[k % 5]) for k in range(10)
+)
+
+#: Seconds of margin: the rover is "out of map" when its centre is this close to the edge.
+EDGE_MARGIN_M = 0.5
+
+
+class LunarRoverEnv(gym.Env):
+    """A Jackal-like lunar rover that must reach a goal safely (Yu et al., Sensors 2021).
+
+    ## Description
+    The rover starts within ``start_radius_m`` of the map centre, the goal lies
+    ``goal_distance_m`` away. It sees the terrain through a 2D lidar and a depth
+    camera, traced against the same height map the physics uses, and is rewarded for
+    progress and penalised for slip, steep attitude and collisions (paper §4).
+
+    ## Action Space
+    ``Discrete(10)``, Table 1: action k drives at v = 1.0 m/s (k < 5) or 0.5 m/s, and
+    ω = [1, 0.5, 0, -0.5, -1][k % 5] rad/s, held for ``control_dt`` = 0.2 s (5 Hz).
+
+    ## Observation Space
+    ``Dict``:
+    - ``depth``: uint8 (4, 80, 80), the last 4 depth frames, 0 = 0.1 m … 255 = 10 m,
+      missing returns = 255;
+    - ``lidar``: float32 (3, 180), the last 3 scans / range_max, missing returns = 1;
+    - ``state``: float32 (4,): heading error to the goal / π, distance to the goal /
+      start distance (clipped to [0, 2]), last v / v_max, last ω / ω_max.
+    Index 0 of each stack is the newest frame.
+
+    ## Rewards
+    Eq. 3: r = r_dis + α_s · r_safe, with r_dis (Eq. 4) = +10 at the goal, −10 on
+    collision (nearest lidar return < d_min), else the distance gained; r_safe (Eq. 5)
+    = −10 past θ_max/φ_max, else −slip·β, with Eq. 6 slip = A·e^{Bθ} (clipped to
+    [0, 1]) and β = C·e^{D|φ|}, or the measured slip if ``reward.slip_source`` is
+    "measured". Leaving the map costs −10 (not in the paper). Every term is in
+    ``info["reward_terms"]``, unweighted.
+
+    ## Starting State
+    Start uniform in the disc of radius ``start_radius_m`` about the origin, heading
+    uniform, goal at ``goal_distance_m`` in a uniform direction; both on ground gentler
+    than ``max_spawn_slope_deg`` and ``map_margin_m`` inside the map. ``reset(options=
+    {"start": (x, y, yaw), "goal": (x, y)})`` fixes them; ``{"map_seed": s}`` draws a
+    new map.
+
+    ## Episode End
+    Terminated on "goal", "collision", "attitude" or "out_of_map"; truncated on
+    "time_limit" after ``max_steps`` (T). ``info["termination"]`` says which.
+
+    ## Arguments
+    ``stage`` (a curriculum key or a YAML path), ``mode`` ("kinematic" | "physics"),
+    ``small`` (the stage's small variant), ``overrides`` (nested settings), ``config``
+    (a resolved :class:`EnvConfig`, instead of the stage), ``heightmap`` (use this map),
+    ``map_seed`` (fix the procedural map), ``render_mode`` ("rgb_array").
+
+    ## Version History
+    - v0: first release.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 5}
+
+    def __init__(
+        self,
+        stage: str = "scene1",
+        mode: Optional[str] = None,
+        small: bool = False,
+        overrides: Optional[Mapping[str, Any]] = None,
+        config: Optional[EnvConfig] = None,
+        heightmap: Optional[HeightMap] = None,
+        map_seed: Optional[int] = None,
+        render_mode: Optional[str] = None,
+    ) -> None:
+        if config is None:
+            from curricula import load_stage
+
+            config = load_stage(stage, small=small, overrides=overrides)
+        elif overrides:
+            config = validate(merge_overrides(config, overrides))
+        if mode is not None:
+            config = validate(dataclasses.replace(config, mode=mode))
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ConfigError(f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}")
+        self.cfg: EnvConfig = config
+        self.render_mode = render_mode
+        self._pending: Optional[EnvConfig] = None
+        self._fixed_map = heightmap
+        self._map_seed = map_seed
+        self.hm: Optional[HeightMap] = None
+        self._client: Optional[int] = None
+        self._rover = None
+        self._lidar: Optional[Lidar] = None
+        self._depth: Optional[DepthCamera] = None
+        self._spawn_slope: Optional[np.ndarray] = None
+
+        lc, dc = config.lidar, config.depth
+        self.action_space = spaces.Discrete(len(ACTIONS))
+        self.observation_space = spaces.Dict(
+            {
+                "depth": spaces.Box(0, 255, (dc.stack, dc.height, dc.width), np.uint8),
+                "lidar": spaces.Box(0.0, 1.0, (lc.stack, lc.beams), np.float32),
+                "state": spaces.Box(
+                    np.array([-1.0, 0.0, 0.0, -1.0], np.float32),
+                    np.array([1.0, 2.0, 1.0, 1.0], np.float32),
+                    dtype=np.float32,
+                ),
+            }
+        )
+        self._lidar_stack = np.ones((lc.stack, lc.beams), np.float32)
+        self._depth_stack = np.full((dc.stack, dc.height, dc.width), 255, np.uint8)
+        self._ranges = np.full(lc.beams, lc.range_max_m, np.float32)
+        self._depth_m = np.full((dc.height, dc.width), dc.range_max_m, np.float32)
+        self._state_vec = np.zeros(4, np.float32)
+        #: Per-part seconds accumulated by step() when set to a dict (``lunar-demo bench``).
+        self.timings: Optional[dict[str, float]] = None
+        self._reset_episode_fields()
+
+    def enable_timings(self) -> dict[str, float]:
+        """Start accumulating per-part step times (physics, lidar, depth, reward, total)."""
+        self.timings = dict.fromkeys(("physics", "lidar", "depth", "reward", "total", "steps"), 0.0)
+        return self.timings
+
+    # ------------------------------------------------------------------ config
+    def configure(self, config: Optional[EnvConfig] = None, **overrides: Any) -> str:
+        """Change settings from the next reset on (the viewer's sliders, curriculum promotion).
+
+        Args:
+            config: a whole new stage configuration, or None to keep the current one.
+            overrides: nested overrides applied on top, e.g. ``reward={"alpha_s": 0}``.
+
+        Returns:
+            A line saying when the change applies.
+        """
+        cfg = config if config is not None else (self._pending or self.cfg)
+        if overrides:
+            cfg = merge_overrides(cfg, overrides)
+        cfg = validate(cfg)
+        old = self.cfg
+        for name in ("lidar", "depth"):
+            if (getattr(cfg, name).stack, getattr(cfg, name).beams if name == "lidar" else getattr(cfg, name).width) != (
+                getattr(old, name).stack,
+                getattr(old, name).beams if name == "lidar" else getattr(old, name).width,
+            ):
+                raise ConfigError(f"{name} shape cannot change on a live env: spaces are identical across stages")
+        self._pending = cfg
+        return "applies at the next reset"
+
+    def set_stage(self, stage: str, small: bool = False, **overrides: Any) -> str:
+        """Switch curriculum stage at the next reset (use through ``VecEnv.env_method``)."""
+        from curricula import load_stage
+
+        cfg = load_stage(stage, small=small, overrides=overrides or None)
+        cfg = dataclasses.replace(cfg, mode=self.cfg.mode)
+        self._fixed_map = None
+        self._map_seed = None
+        return self.configure(cfg)
+
+    def set_heightmap(self, hm: HeightMap) -> str:
+        """Drive on this map from the next reset on (a loaded DEM, say)."""
+        check_fits(hm, self._pending or self.cfg)
+        self._fixed_map = hm
+        self._pending = self._pending or self.cfg
+        return "applies at the next reset"
+
+    # ------------------------------------------------------------------- reset
+    def _reset_episode_fields(self) -> None:
+        self.step_count = 0
+        self.start = np.zeros(3)
+        self.goal = np.zeros(2)
+        self.path: list[np.ndarray] = []
+        self.slip_path: list[float] = []
+        self.last_terms: dict[str, float] = {}
+        self.last_info: dict[str, Any] = {}
+        self._last_action = (0.0, 0.0)
+        self._d_prev = 0.0
+        self._d_start = 1.0
+        self.state_rover: Optional[RoverState] = None
+
+    def _ensure_map(self, seed_map: bool, options: Mapping[str, Any]) -> None:
+        changed_cfg = False
+        if self._pending is not None:
+            mode_changed = self._pending.mode != self.cfg.mode
+            terrain_changed = self._pending.terrain != self.cfg.terrain or self._fixed_map is not None
+            self.cfg = self._pending
+            self._pending = None
+            changed_cfg = True
+            if mode_changed:
+                self._teardown_physics()
+                self._rover = None
+            if terrain_changed:
+                self.hm = None
+        want_new = self.hm is None or "map_seed" in options or (self.cfg.new_map_each_reset and self._fixed_map is None)
+        if not want_new and not (changed_cfg and self._rover is None):
+            return
+        if want_new:
+            if self._fixed_map is not None:
+                hm = self._fixed_map
+            else:
+                if "map_seed" in options:
+                    ms = int(options["map_seed"])
+                elif self._map_seed is not None and not self.cfg.new_map_each_reset:
+                    ms = self._map_seed
+                else:
+                    ms = int(self.np_random.integers(0, 2**31 - 1))
+                self._map_seed_used = ms
+                hm = build_heightmap(self.cfg.terrain, ms)
+            check_fits(hm, self.cfg)
+            self._install_map(hm)
+        elif self._rover is None:
+            self._install_map(self.hm)
+
+    def _install_map(self, hm: HeightMap) -> None:
+        self.hm = hm
+        self._spawn_slope = None
+        self._lidar = Lidar(self.cfg.lidar, hm)
+        self._depth = DepthCamera(self.cfg.depth, hm)
+        if self.cfg.mode == "physics":
+            if self._client is None:
+                from . import world
+
+                self._client = world.connect(self.cfg.gravity, self.cfg.physics_dt)
+            if self._rover is None:
+                self._rover = rover_from_mode(
+                    "physics", self._client, hm, self.cfg.rover, self.cfg.physics_dt, self.cfg.control_dt
+                )
+            else:
+                self._rover.replace_terrain(hm)
+        else:
+            if self._rover is None:
+                self._rover = rover_from_mode("kinematic", None, hm, self.cfg.rover, control_dt=self.cfg.control_dt)
+            else:
+                self._rover.set_heightmap(hm)
+
+    def _spawn_ok(self, x: float, y: float) -> bool:
+        hm = self.hm
+        assert hm is not None
+        if not hm.contains(x, y, self.cfg.map_margin_m):
+            return False
+        if self._spawn_slope is None:
+            from scipy.ndimage import maximum_filter
+
+            w = max(1, int(math.ceil(self.cfg.rover.length_m / hm.cell)))
+            self._spawn_slope = maximum_filter(hm.slope_deg(), size=2 * w + 1, mode="nearest")
+        i, j = hm.index_of_xy(x, y)
+        return bool(self._spawn_slope[j, i] <= self.cfg.max_spawn_slope_deg)
+
+    def _sample_task(self) -> tuple[np.ndarray, np.ndarray]:
+        rng = self.np_random
+        cfg = self.cfg
+        for _ in range(2000):
+            r = cfg.start_radius_m * math.sqrt(rng.uniform())
+            a = rng.uniform(-math.pi, math.pi)
+            sx, sy = r * math.cos(a), r * math.sin(a)
+            if not self._spawn_ok(sx, sy):
+                continue
+            for _ in range(20):
+                b = rng.uniform(-math.pi, math.pi)
+                gx = sx + cfg.goal_distance_m * math.cos(b)
+                gy = sy + cfg.goal_distance_m * math.sin(b)
+                if self._spawn_ok(gx, gy):
+                    yaw = rng.uniform(-math.pi, math.pi)
+                    return np.array([sx, sy, yaw]), np.array([gx, gy])
+        raise TerrainError(
+            f"could not place a start within {cfg.start_radius_m:g} m of the centre and a goal "
+            f"{cfg.goal_distance_m:g} m away on ground gentler than {cfg.max_spawn_slope_deg:g}° "
+            f"in 2000 tries on this map ({self.hm.provenance.describe() if self.hm else '?'}); "
+            "raise max_spawn_slope_deg or use a gentler map"
+        )
+
+    def reset(self, *, seed: Optional[int] = None, options: Optional[Mapping[str, Any]] = None):
+        super().reset(seed=seed)
+        options = dict(options or {})
+        self._ensure_map(seed is not None, options)
+        self._reset_episode_fields()
+        start, goal = self._sample_task()
+        if "start" in options:
+            start = np.asarray(options["start"], np.float64).reshape(3)
+        if "goal" in options:
+            goal = np.asarray(options["goal"], np.float64).reshape(2)
+        self.start, self.goal = start, goal
+        st = self._rover.reset(float(start[0]), float(start[1]), float(start[2]))
+        self.state_rover = st
+        self._d_prev = self._d_start = max(float(np.hypot(*(goal - st.position[:2]))), 1e-6)
+        self.path = [st.position.copy()]
+        self._observe(st, fill=True)
+        info = self._info(st, {}, None, self._d_prev)
+        self.last_info = info
+        return self._obs(), info
+
+    # -------------------------------------------------------------------- step
+    def step(self, action):
+        if self.state_rover is None:
+            raise RuntimeError("call reset() before step()")
+        if not self.action_space.contains(action):
+            raise ValueError(f"action must be an integer in [0, {len(ACTIONS) - 1}], got {action!r}")
+        prof = self.timings
+        t0 = time.perf_counter() if prof is not None else 0.0
+        v, omega = ACTIONS[int(action)]  # act (Table 1)
+        st = self._rover.step(v, omega)  # simulate
+        self.state_rover = st
+        self._last_action = (v, omega)
+        self.step_count += 1
+        if prof is not None:
+            t1 = time.perf_counter()
+            prof["physics"] += t1 - t0
+        self._observe(st)  # observe
+        if prof is not None:
+            t2 = time.perf_counter()
+        d_now = float(np.hypot(*(self.goal - st.position[:2])))
+        nearest = float(self._ranges.min())
+        out = not self.hm.contains(st.position[0], st.position[1], EDGE_MARGIN_M)
+        slip_m, beta_m = self._model_slip(st)
+        r = self.cfg.reward
+        if r.slip_source == "measured":
+            slip, beta = st.slip_measured, st.slip_angle_measured_deg
+        else:
+            slip, beta = slip_m, beta_m
+        terms = rw.reward_terms(  # reward
+            self._d_prev, d_now, nearest, st.pitch_deg, st.roll_deg, slip, beta, out, r
+        )
+        cause = rw.termination(  # done
+            d_now, nearest, st.pitch_deg, st.roll_deg, out, self.step_count, self.cfg.max_steps, r
+        )
+        if prof is not None:
+            prof["reward"] += time.perf_counter() - t2
+        self._d_prev = d_now
+        self.last_terms = terms
+        self.path.append(st.position.copy())
+        self.slip_path.append(st.slip_measured)
+        info = self._info(st, terms, cause, d_now)  # info
+        self.last_info = info
+        terminated = cause is not None and cause != "time_limit"
+        truncated = cause == "time_limit"
+        obs = self._obs()
+        if prof is not None:
+            prof["total"] += time.perf_counter() - t0
+            prof["steps"] += 1
+        return obs, float(terms["total"]), terminated, truncated, info
+
+    # ------------------------------------------------------------- internals
+    def _model_slip(self, st: RoverState) -> tuple[float, float]:
+        r = self.cfg.reward
+        return rw.slip_model(st.pitch_deg, r.slip_a, r.slip_b), rw.slip_angle_model(st.roll_deg, r.slip_c, r.slip_d)
+
+    def _observe(self, st: RoverState, fill: bool = False) -> None:
+        lc = self.cfg.lidar
+        prof = self.timings
+        t0 = time.perf_counter() if prof is not None else 0.0
+        self._ranges = self._lidar.scan(st.position, st.rotation)
+        if prof is not None:
+            t1 = time.perf_counter()
+            prof["lidar"] += t1 - t0
+        self._depth_m = self._depth.frame(st.position, st.rotation)
+        if prof is not None:
+            prof["depth"] += time.perf_counter() - t1
+        scan = np.minimum(self._ranges / lc.range_max_m, 1.0).astype(np.float32)
+        img = self._depth.encode(self._depth_m)
+        if fill:
+            self._lidar_stack[:] = scan
+            self._depth_stack[:] = img
+        else:
+            self._lidar_stack[1:] = self._lidar_stack[:-1].copy()
+            self._lidar_stack[0] = scan
+            self._depth_stack[1:] = self._depth_stack[:-1].copy()
+            self._depth_stack[0] = img
+        dx, dy = self.goal - st.position[:2]
+        heading_err = math.atan2(dy, dx) - st.yaw
+        heading_err = (heading_err + math.pi) % (2 * math.pi) - math.pi
+        d = math.hypot(dx, dy)
+        rc = self.cfg.rover
+        self._state_vec[:] = (
+            heading_err / math.pi,
+            min(max(d / self._d_start, 0.0), 2.0),
+            self._last_action[0] / rc.v_max,
+            self._last_action[1] / rc.omega_max,
+        )
+
+    def _obs(self) -> dict[str, np.ndarray]:
+        return {
+            "depth": self._depth_stack.copy(),
+            "lidar": self._lidar_stack.copy(),
+            "state": np.clip(self._state_vec, self.observation_space["state"].low, self.observation_space["state"].high),
+        }
+
+    def _info(self, st: RoverState, terms: dict[str, float], cause: Optional[str], d_now: float) -> dict[str, Any]:
+        slip_m, beta_m = self._model_slip(st)
+        return {
+            "v_cmd": self._last_action[0],
+            "omega_cmd": self._last_action[1],
+            "pitch_deg": float(st.pitch_deg),
+            "roll_deg": float(st.roll_deg),
+            "slip_model": float(slip_m),
+            "slip_angle_model_deg": float(beta_m),
+            "slip_measured": float(st.slip_measured),
+            "slip_angle_measured_deg": float(st.slip_angle_measured_deg),
+            "position": st.position.astype(np.float64).copy(),
+            "distance_to_goal": float(d_now),
+            "nearest_obstacle": float(self._ranges.min()),
+            "reward_terms": dict(terms),
+            "termination": cause,
+            "is_success": cause == "goal",
+            "step": self.step_count,
+        }
+
+    # ------------------------------------------------------------- snapshots
+    def snapshot(self) -> dict[str, Any]:
+        """Plain numpy data for the viewer: pose, sensors, reward terms, metrics."""
+        st = self.state_rover
+        if st is None:
+            raise RuntimeError("call reset() before snapshot()")
+        return {
+            "stage": self.cfg.name,
+            "mode": self.cfg.mode,
+            "step": self.step_count,
+            "position": st.position.copy(),
+            "rotation": st.rotation.copy(),
+            "yaw": float(st.yaw),
+            "pitch_deg": float(st.pitch_deg),
+            "roll_deg": float(st.roll_deg),
+            "wheel_contacts": st.wheel_contacts.copy(),
+            "wheel_points": st.wheel_points.copy(),
+            "lidar_origin": self._lidar.origin(st.position, st.rotation),
+            "lidar_endpoints": self._lidar.endpoints(st.position, st.rotation, self._ranges),
+            "lidar_hits": self._ranges < self.cfg.lidar.range_max_m,
+            "lidar_ranges": self._ranges.copy(),
+            "depth_m": self._depth_m.copy(),
+            "depth_uint8": self._depth_stack[0].copy(),
+            "goal": np.array([self.goal[0], self.goal[1], float(self.hm.height_at(*self.goal))]),
+            "start": self.start.copy(),
+            "path": np.array(self.path),
+            "slip_path": np.array(self.slip_path, np.float32),
+            "reward_terms": dict(self.last_terms),
+            "info": {k: v for k, v in self.last_info.items() if k != "reward_terms"},
+        }
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        from .preview import topdown_image
+
+        return topdown_image(self.hm, np.array(self.path)[:, :2], self.goal, self.state_rover)
+
+    # --------------------------------------------------------------- cleanup
+    def _teardown_physics(self) -> None:
+        if self._client is not None:
+            from . import world
+
+            try:
+                world.p.disconnect(physicsClientId=self._client)
+            except Exception:  # noqa: BLE001 - already gone
+                pass
+            self._client = None
+
+    def close(self) -> None:
+        self._teardown_physics()
+        self._rover = None
+        super().close()
