@@ -20,10 +20,10 @@ Conventions (both modes):
     * wheels are always ordered front_left, front_right, rear_left, rear_right.
 
 Swapping terrain (the env may draw a new map on reset): call ``set_heightmap(hm)`` on
-either rover, then ``reset(x, y, yaw)``. :meth:`PhysicsRover.set_heightmap` (the same
-as :meth:`PhysicsRover.replace_terrain`) rebuilds the rover's client around the new
-heightfield (made with :func:`lunar_env.world.create_terrain_body`), because Bullet
-cannot free a removed heightfield's memory any other way.
+either rover, then ``reset(x, y, yaw)``. The physics rover drives on a window of the
+map that follows it (:class:`lunar_env.world.TerrainPatch`): a whole-map PyBullet
+heightfield costs ~1 kB per cell and its memory cannot be freed; the window's data
+are replaced in place when it re-centres or the map changes.
 """
 
 from __future__ import annotations
@@ -438,8 +438,12 @@ class PhysicsRover:
             [p.getJointInfo(self.body, j, physicsClientId=cid)[14] for j in self.wheel_joints]
         ) + self._com_offset
         if terrain_body is None:
-            self.terrain_body = world.create_terrain_body(cid, self.hm, friction=GROUND_FRICTION)
+            # A window of the map that follows the rover (see world.TerrainPatch): a
+            # whole-map heightfield costs ~1 kB per cell in PyBullet.
+            self.patch: world.TerrainPatch | None = world.TerrainPatch(cid, self.hm, friction=GROUND_FRICTION)
+            self.terrain_body = self.patch.body
         else:
+            self.patch = None
             self.terrain_body = int(terrain_body)
             p.changeDynamics(self.terrain_body, -1, lateralFriction=GROUND_FRICTION, physicsClientId=cid)
         self._state = None
@@ -447,22 +451,25 @@ class PhysicsRover:
 
     # ----------------------------------------------------------------- terrain
     def replace_terrain(self, hm: HeightMap) -> int:
-        """Drive on ``hm`` from now on: rebuild this client's world; returns the new terrain body.
+        """Drive on ``hm`` from now on; returns the terrain body. Call ``reset`` next.
 
-        This calls ``p.resetSimulation`` on the rover's client, then restores its
-        gravity and settings, reloads the rover and creates ``hm``'s heightfield with
-        :func:`lunar_env.world.create_terrain_body`. Removing only the old terrain
-        body is not enough: Bullet refuses to free a heightfield's collision shape
-        ("it is used") even after its body is gone, which leaked ~370 MB per swap of
-        an 801 × 801 map (200 m at 0.25 m); ``resetSimulation`` frees it. Any other
-        bodies the caller put in this client are removed too, and the body ids
-        change. Call ``reset(x, y, yaw)`` next.
+        With the rover's own terrain window (the default), the window's data are
+        replaced in place: no new PyBullet memory, a millisecond. When the window's
+        grid changes (another cell size) or an external terrain body was adopted, the
+        client is rebuilt with ``p.resetSimulation``: Bullet refuses to free a
+        heightfield's collision shape ("it is used") even after its body is removed,
+        which leaked ~370 MB per swap of an 801 × 801 whole-map field.
         """
+        self.hm = hm
+        if self.patch is not None and self.patch.same_grid(hm):
+            self.patch.set_heightmap(hm)
+            self.terrain_body = self.patch.body
+            self._state = None
+            return self.terrain_body
         cid = self.client
         gravity = p.getPhysicsEngineParameters(physicsClientId=cid)["gravityAccelerationZ"]
         p.resetSimulation(physicsClientId=cid)
         p.setGravity(0.0, 0.0, gravity, physicsClientId=cid)
-        self.hm = hm
         self._build(None)
         return self.terrain_body
 
@@ -485,6 +492,8 @@ class PhysicsRover:
         target 0) for :data:`SETTLE_TIME_S` of physics so the contacts load up.
         """
         cid, body = self.client, self.body
+        if self.patch is not None:
+            self.patch.center_on(float(x), float(y))
         pos, rot, _ = terrain_pose(self.hm, float(x), float(y), float(yaw), self.cfg)
         com = pos + rot @ self._com_offset + DROP_CLEARANCE_M * rot[:, 2]
         p.resetBasePositionAndOrientation(body, com.tolist(), _quat_from_rotation(rot), physicsClientId=cid)
@@ -508,6 +517,8 @@ class PhysicsRover:
         if self._state is None:
             raise RuntimeError("call reset(x, y, yaw) before step(v, omega)")
         cid, body, joints = self.client, self.body, self.wheel_joints
+        if self.patch is not None:  # keep the terrain window under the rover
+            self.patch.ensure(float(self._state.position[0]), float(self._state.position[1]))
         v, omega = float(v), float(omega)
         dv_max = self.cfg.max_accel_mps2 * self.physics_dt
         r = self.cfg.wheel_radius_m

@@ -389,23 +389,58 @@ def _map_entry(hm: HeightMap, origin: np.ndarray, dirs: np.ndarray, t_max: float
     return np.where(t0 <= t1, t0, np.inf)
 
 
-def _trace_reference(
-    client: int, hm: HeightMap, origin: np.ndarray, dirs: np.ndarray, t_min: float, t_max: float
-) -> np.ndarray:
-    """Returns [t] of rays ``origin + t·dirs`` through Bullet, with the fast path's rules."""
+def _bullet_rays(client: int, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
+    """Hit fraction of each segment ``starts → ends`` through ``rayTestBatch``; NaN for none."""
     import pybullet as p
 
-    n = len(dirs)
-    ends = origin + dirs * t_max
-    frac = np.full(n, np.nan)
-    batch = int(getattr(p, "MAX_RAY_INTERSECTION_BATCH_SIZE", 16384))
-    starts = np.broadcast_to(origin, (n, 3))
-    for k in range(0, n, batch):
+    batch = int(getattr(p, "MAX_RAY_INTERSECTION_BATCH_SIZE", 16384))  # 16384 in PyBullet 3.2
+    frac = np.full(len(starts), np.nan)
+    for k in range(0, len(starts), batch):
         hits = p.rayTestBatch(starts[k : k + batch].tolist(), ends[k : k + batch].tolist(), physicsClientId=client)
         for m, hit in enumerate(hits):
             if hit[0] >= 0:
                 frac[k + m] = hit[2]
-    t = np.where(np.isnan(frac), t_max, np.maximum(frac * t_max, t_min))
+    return frac
+
+
+def _bullet_first_crossing(client: int, origin: np.ndarray, dirs: np.ndarray, t_max: float) -> np.ndarray:
+    """[t] of the first terrain crossing of each ray ``origin + t·dirs`` in Bullet; NaN for none.
+
+    Bullet's heightfield raycast accelerator (``ProcessVBoundsAction`` in
+    btHeightfieldTerrainShape.cpp, PyBullet 3.2.x) tests ``enterPos[1]`` - the
+    grid y coordinate - where it means the entry *height*, so it drops any 16-cell
+    chunk that a rising ray leaves above the chunk's top, the chunk the ray hits
+    included. Falling and level rays are unaffected, so a rising ray is cast
+    backwards, from its far end to the sensor, which finds its last crossing; casting
+    again from just before each crossing found walks back to the first one.
+    """
+    n = len(dirs)
+    starts = np.broadcast_to(origin, (n, 3))
+    t = _bullet_rays(client, starts, origin + dirs * t_max) * t_max
+    rising = np.flatnonzero(dirs[:, 2] > 0.0)
+    t[rising] = np.nan
+    reach = np.full(len(rising), float(t_max))  # search [0, reach] backwards
+    for _ in range(64):  # a crossing per round; rays cross a few times at most
+        if len(rising) == 0:
+            break
+        far = origin + dirs[rising] * reach[:, None]
+        frac = _bullet_rays(client, far, np.broadcast_to(origin, far.shape))
+        found = ~np.isnan(frac)
+        th = reach[found] * (1.0 - frac[found])
+        t[rising[found]] = th
+        # Step just short of the crossing so the next cast looks only before it.
+        rising, reach = rising[found], th * (1.0 - 1e-9) - 1e-9
+        keep = reach > 0.0
+        rising, reach = rising[keep], reach[keep]
+    return t
+
+
+def _trace_reference(
+    client: int, hm: HeightMap, origin: np.ndarray, dirs: np.ndarray, t_min: float, t_max: float
+) -> np.ndarray:
+    """[t] returns of rays ``origin + t·dirs`` through Bullet, with the fast path's rules."""
+    th = _bullet_first_crossing(client, origin, dirs, t_max)
+    t = np.where(np.isnan(th), t_max, np.maximum(th, t_min))
 
     # A ray that begins under the surface (origin below ground, or entering the map
     # beneath it) returns where it begins. Bullet would instead report where it comes
@@ -418,12 +453,8 @@ def _trace_reference(
         lo, hi = float(hm.heights.min()), float(hm.heights.max())
         top = np.column_stack([pts[:, :2], np.full(len(pts), hi + 1.0)])
         bottom = np.column_stack([pts[:, :2], np.full(len(pts), lo - 1.0)])
-        surface = np.full(len(pts), -np.inf)
-        for k in range(0, len(pts), batch):
-            hits = p.rayTestBatch(top[k : k + batch].tolist(), bottom[k : k + batch].tolist(), physicsClientId=client)
-            for m, hit in enumerate(hits):
-                if hit[0] >= 0:
-                    surface[k + m] = hit[3][2]
+        frac = _bullet_rays(client, top, bottom)
+        surface = np.where(np.isnan(frac), -np.inf, top[:, 2] + frac * (bottom[:, 2] - top[:, 2]))
         below = pts[:, 2] <= surface
         idx = np.flatnonzero(over)[below[inverse.ravel()]]
         t[idx] = np.maximum(t_start[idx], t_min)

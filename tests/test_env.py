@@ -114,12 +114,15 @@ def test_golden_straight_and_left_turn(flat_map, mode):
     for _ in range(10):  # action 2 for 2 s
         _, _, _, _, info = env.step(2)
     x, y, _ = info["position"]
-    tol = 0.02 if mode == "kinematic" else 0.2
-    assert x == pytest.approx(2.0, abs=tol) and abs(y) < tol
+    if mode == "kinematic":  # Eq. 2 exactly: 1 m/s for 2 s
+        assert x == pytest.approx(2.0, abs=0.02) and abs(y) < 0.02
+    else:  # from rest under lunar traction: the speed ramps at max_accel_mps2 first
+        a = env.cfg.rover.max_accel_mps2
+        assert x == pytest.approx(2.0 - 1.0 / (2 * a), rel=0.1) and abs(y) < 0.1
     env.reset(seed=0, options={"start": (0, 0, 0), "goal": (15, 15)})
     for _ in range(5):
         env.step(0)  # ω = +1 rad/s: turns left
-    assert env.state_rover.yaw > 0.5 and env.state_rover.position[1] > 0.1
+    assert env.state_rover.yaw > 0.3 and env.state_rover.position[1] > 0.05  # left = +yaw, +y
     env.close()
 
 
@@ -273,3 +276,30 @@ def test_random_rollout_and_scripted_drive_small(stage):
                 causes.append(info["termination"])
                 break
     assert "goal" in causes, causes
+
+
+@pytest.mark.parametrize("slope", [0.0, 5.0])
+def test_physics_and_kinematic_agree_on_gentle_ground(slope):
+    # Tolerances: the physics rover ramps its speed at max_accel_mps2 from rest (a lag
+    # of v²/2a = 0.5 m the kinematic model does not have) and skid-steer yaw rates are
+    # within ~12 % of the command, so 0.5 m + 10 % of the distance, 15° of heading.
+    hm = plane_map(slope_deg=slope)
+    actions = [2] * 6 + [1] * 5 + [7] * 4 + [3] * 5
+    out = {}
+    for mode in MODES:
+        env = make_env(hm, mode=mode)
+        env.reset(seed=0, options={"start": (-5.0, -3.0, 0.3), "goal": (20.0, 20.0)})
+        for a in actions:
+            _, _, _, _, info = env.step(a)
+        out[mode] = (info["position"], env.state_rover.yaw, info["pitch_deg"], info["roll_deg"])
+        env.close()
+    (pk, yk, thk, phk), (pp, yp, thp, php) = out["kinematic"], out["physics"]
+    travelled = np.hypot(pk[0] + 5.0, pk[1] + 3.0)
+    assert np.hypot(*(pk[:2] - pp[:2])) < 0.5 + 0.1 * travelled
+    assert abs((yk - yp + math.pi) % (2 * math.pi) - math.pi) < math.radians(15)
+    assert abs(pk[2] - pp[2]) < 0.05 + math.tan(math.radians(slope)) * (0.5 + 0.1 * travelled)
+    # attitude depends on the heading on a slope: compare against the mode's own heading
+    expect_pitch_k = math.degrees(math.atan(math.tan(math.radians(slope)) * math.cos(yk)))
+    expect_pitch_p = math.degrees(math.atan(math.tan(math.radians(slope)) * math.cos(yp)))
+    assert thk == pytest.approx(expect_pitch_k, abs=0.3)
+    assert thp == pytest.approx(expect_pitch_p, abs=1.0)

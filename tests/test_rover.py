@@ -440,3 +440,31 @@ def test_step_before_reset_says_what_to_do(client):
     for r in (KinematicRover(FLAT), PhysicsRover(client, FLAT)):
         with pytest.raises(RuntimeError, match="reset"):
             r.step(1.0, 0.0)
+
+
+def test_physics_drives_across_terrain_window_recentres(client):
+    # 30 m up a 5° plane crosses several re-centrings of the 24 m terrain window
+    # (every 4 m); the ride must stay smooth: pitch steady, wheels on the ground.
+    hm = plane(5.0, size_m=40.0)
+    r = PhysicsRover(client, hm, CFG, DT, CONTROL_DT)
+    r.reset(-15.0, 0.0, 0.0)
+    states = drive(r, [(1.0, 0.0)] * 150)
+    assert r.patch is not None and r.patch.rebuilds >= 4
+    pitches = np.array([s.pitch_deg for s in states[10:]])
+    assert np.abs(pitches - 5.0).max() < 1.5
+    assert all(s.wheel_contacts.sum() >= 3 for s in states[10:])
+    assert states[-1].position[0] > 12.0
+
+
+def test_physics_terrain_swaps_keep_memory_flat(client):
+    def rss_mb() -> float:
+        with open("/proc/self/status") as f:
+            return next(int(l.split()[1]) / 1024 for l in f if l.startswith("VmRSS:"))
+
+    r = PhysicsRover(client, FLAT, CFG, DT, CONTROL_DT)
+    r.replace_terrain(plane(3.0))
+    before = rss_mb()
+    for k in range(10):
+        r.replace_terrain(plane(float(k)))
+        r.reset(0.0, 0.0, 0.0)
+    assert rss_mb() - before < 30
