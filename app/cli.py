@@ -40,7 +40,21 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     from lunar_env.config import ConfigError
     from lunar_env.terrain import TerrainError
 
-    return (UserError, ConfigError, TerrainError, FileNotFoundError)
+    errors: list[type[BaseException]] = [UserError, ConfigError, TerrainError, FileNotFoundError]
+    try:
+        from agents.store import AgentError
+        from agents.train import TrainError
+
+        errors += [AgentError, TrainError]
+    except ImportError:  # the agents' stack (torch) is not installed
+        pass
+    try:
+        from agents.astar import PlanningError
+
+        errors.append(PlanningError)
+    except ImportError:
+        pass
+    return tuple(errors)
 
 
 def _emit(obj: Any, as_json: bool, human: str) -> None:
@@ -159,6 +173,157 @@ def bench(
         raise UserError(f"unknown mode(s) {', '.join(bad)}; use physics and/or kinematic")
     report = run_bench(st, md, steps=steps, subproc=subproc, small=small, log=_log)
     _emit(report, as_json, format_table(report))
+
+
+# ------------------------------------------------------------------------ train
+def _split(csv_text: str) -> list[str]:
+    return [s.strip() for s in csv_text.split(",") if s.strip()]
+
+
+@app.command()
+def train(
+    algo: str = typer.Option("ppo", help="ppo or dqn."),
+    stages: str = typer.Option("scene1,scene2,scene3", help="Curriculum stages, in order."),
+    timesteps: int = typer.Option(100_000, min=1, help="Total env steps over all stages."),
+    preset: str = typer.Option("fast", help="Hyperparameters: paper (Tables 2/4) or fast (CPU minutes)."),
+    network: Optional[str] = typer.Option(None, help="Override the preset's network: paper or light."),
+    n_envs: Optional[int] = typer.Option(None, min=1, help="Parallel envs (default: the preset's)."),
+    seed: int = typer.Option(0, help="Seed for the model and the envs."),
+    out: Optional[Path] = typer.Option(None, help="Run folder (default runs/<algo>-<preset>-s<seed>)."),
+    resume: Optional[Path] = typer.Option(None, help="Continue the stopped run in this folder to its total."),
+    mode: str = typer.Option("kinematic", help="Dynamics while training: kinematic (fast) or physics."),
+    small: bool = typer.Option(False, help="Use the stages' small variants (tests, demos)."),
+    promote_at: float = typer.Option(0.9, min=0.0, max=1.0, help="Success rate over the window that promotes."),
+    window: int = typer.Option(50, min=1, help="Episodes in the promotion window."),
+    new_map_every: int = typer.Option(10, min=0, help="Fresh procedural map every N resets (0 = one map per env)."),
+    checkpoint_every: int = typer.Option(20_000, min=1, help="Checkpoint interval [steps]."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
+) -> None:
+    """Train PPO or DQN through curriculum stages; checkpoints, TensorBoard, Ctrl-C saves."""
+    from agents.train import TrainSpec, train as run_train
+
+    command = "lunar-demo " + " ".join(sys.argv[1:])
+    if resume is not None:
+        spec = TrainSpec(out=str(resume), command=command)
+    else:
+        if algo not in ("ppo", "dqn"):
+            raise UserError(f"unknown algorithm '{algo}'; use ppo or dqn")
+        if mode not in ("kinematic", "physics"):
+            raise UserError(f"unknown mode '{mode}'; use kinematic or physics")
+        out = out or Path("runs") / f"{algo}-{preset}-s{seed}"
+        spec = TrainSpec(
+            algo=algo, stages=_split(stages), timesteps=timesteps, preset=preset, network=network, n_envs=n_envs,
+            seed=seed, out=str(out), mode=mode, small=small, promote_at=promote_at, window=window,
+            new_map_every=new_map_every, checkpoint_every=checkpoint_every, command=command,
+        )
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+    from rich.console import Console
+
+    console = Console(stderr=True)
+    with Progress(
+        TextColumn("[bold]{task.fields[stage]}"), BarColumn(), TextColumn("{task.completed:>9,.0f}/{task.total:,.0f}"),
+        TextColumn("success {task.fields[succ]:>5}  {task.fields[fps]:>5} steps/s  ep {task.fields[eps]}"),
+        TimeElapsedColumn(), TimeRemainingColumn(), console=console, transient=False,
+    ) as bar:
+        task = bar.add_task("train", total=spec.timesteps, stage="…", succ="—", fps="—", eps=0)
+
+        def on_progress(d: dict[str, Any]) -> None:
+            bar.update(task, completed=d["timesteps"], total=d["total"], stage=d["stage"],
+                       succ=f"{100 * d['success_rate']:.0f}%", fps=f"{d['fps']:.0f}", eps=d["episodes"])
+            if "event" in d:
+                console.log(d["event"])
+
+        try:
+            summary = run_train(spec, resume=resume is not None, progress=on_progress)
+        except KeyboardInterrupt as exc:
+            s = exc.args[0] if exc.args and isinstance(exc.args[0], dict) else {"out": spec.out}
+            _log(f"interrupted: saved {s.get('timesteps', '?')} steps to {s['out']}; "
+                 f"continue with `lunar-demo train --resume {s['out']}`")
+            raise SystemExit(130)
+    human = (f"trained {summary['algo']} ({summary['preset']}, {summary['network']} network) for "
+             f"{summary['timesteps']} steps in {summary['wall_s']:.0f} s ({summary['fps']:.0f} steps/s); "
+             f"ended on {summary['stage']}; agent in {summary['out']}")
+    _emit(summary, as_json, human)
+
+
+# ------------------------------------------------------------------------- eval
+@app.command("eval")
+def eval_cmd(
+    agent: str = typer.Option(..., help="A saved agent folder, a shipped agent's name, astar, or random."),
+    stage: str = typer.Option("scene1", help="Stage to evaluate on."),
+    episodes: int = typer.Option(200, min=1, help="Episodes (fixed seeds: seed, seed+1, …)."),
+    seed: int = typer.Option(0, help="First episode seed; the same seeds give every agent the same tasks."),
+    mode: str = typer.Option("physics", help="Dynamics: physics (measured slip) or kinematic."),
+    small: bool = typer.Option(False, help="Use the stage's small variant."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
+) -> None:
+    """Table 3's figures for one agent: success, path length, slip (measured and model), attitude."""
+    from agents.evaluate import evaluate, format_eval
+
+    if mode not in ("kinematic", "physics"):
+        raise UserError(f"unknown mode '{mode}'; use kinematic or physics")
+
+    def prog(k: int, n: int, rec: dict) -> None:
+        if k == n or k % max(1, n // 20) == 0:
+            _log(f"eval: {k}/{n} episodes")
+
+    res = evaluate(agent, stage, episodes=episodes, seed=seed, mode=mode, small=small, progress=prog)
+    _emit(res, as_json, format_eval(res))
+
+
+# ---------------------------------------------------------------------- compare
+def _parse_agents(text: str) -> dict[str, str]:
+    agents: dict[str, str] = {}
+    for item in _split(text):
+        name, _, spec = item.partition("=")
+        spec = spec or name
+        agents[name.strip()] = spec.strip()
+    if not agents:
+        raise UserError("--agents needs at least one agent, e.g. ppo=PATH,dqn=PATH,astar")
+    return agents
+
+
+def _parse_stages(text: str) -> list[str]:
+    if ".." in text:
+        a, _, b = text.partition("..")
+        pa, pb = a.rstrip("0123456789"), b.rstrip("0123456789")
+        if pa != pb or not a[len(pa):].isdigit() or not b[len(pb):].isdigit():
+            raise UserError(f"stage range '{text}' must look like test1..test5")
+        return [f"{pa}{i}" for i in range(int(a[len(pa):]), int(b[len(pb):]) + 1)]
+    return _split(text)
+
+
+@app.command()
+def compare(
+    agents: str = typer.Option(..., help="name=PATH pairs and/or astar, random: ppo=PATH,dqn=PATH,astar"),
+    stage: str = typer.Option("test1..test5", help="Stages: a list or a range like test1..test5."),
+    episodes: int = typer.Option(10, min=1, help="Start/goal pairs per stage (the paper uses 10)."),
+    seed: int = typer.Option(0, help="First seed; all agents get the same tasks."),
+    mode: str = typer.Option("physics", help="Dynamics: physics or kinematic."),
+    small: bool = typer.Option(False, help="Use the stages' small variants."),
+    plot: Optional[Path] = typer.Option(None, help="Write Figure 7/9-style PNGs into this folder."),
+    run: Optional[Path] = typer.Option(None, help="A training run folder whose episodes.csv to plot (Figure 7)."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
+) -> None:
+    """Table 5: agents side by side on the test scenes, the paper's numbers beside ours."""
+    from agents.evaluate import compare as run_compare, format_compare
+
+    if mode not in ("kinematic", "physics"):
+        raise UserError(f"unknown mode '{mode}'; use kinematic or physics")
+    from curricula import stage_names
+
+    sts = _parse_stages(stage)
+    bad = [s for s in sts if s not in stage_names()]
+    if bad:
+        raise UserError(f"unknown stage(s) {', '.join(bad)}; valid stages are: {', '.join(stage_names())}")
+    res = run_compare(_parse_agents(agents), sts, episodes=episodes, seed=seed, mode=mode, small=small,
+                      progress=_log, record_paths=plot is not None)
+    detail = res.pop("_detail", None)
+    if plot is not None:
+        from agents.plots import plot_compare
+
+        res["plots"] = [str(p) for p in plot_compare(res, detail, plot, run)]
+    _emit(res, as_json, format_compare(res) + ("\nplots: " + ", ".join(res["plots"]) if plot else ""))
 
 
 def main() -> None:

@@ -177,7 +177,7 @@ class EnvConfig:
     gravity: float = 1.62  # [m/s²] lunar surface gravity
     mode: str = "kinematic"  # "kinematic" (Eq. 2) or "physics" (PyBullet contact)
     max_spawn_slope_deg: float = 12.0  # [deg] start and goal must sit on gentler ground
-    new_map_each_reset: bool = False  # draw a fresh procedural map on every reset
+    new_map_every: int = 0  # [resets] draw a fresh procedural map every N resets (0 = keep the first)
 
 
 def _field_names(cls: type) -> list[str]:

@@ -112,6 +112,9 @@ class LunarRoverEnv(gym.Env):
         self._lidar: Optional[Lidar] = None
         self._depth: Optional[DepthCamera] = None
         self._spawn_slope: Optional[np.ndarray] = None
+        #: Seed of the current procedural map (None for a given map or before the first reset).
+        self.map_seed: Optional[int] = None
+        self._resets_on_map = 0
 
         lc, dc = config.lidar, config.depth
         self.action_space = spaces.Discrete(len(ACTIONS))
@@ -196,35 +199,38 @@ class LunarRoverEnv(gym.Env):
         self._d_start = 1.0
         self.state_rover: Optional[RoverState] = None
 
-    def _ensure_map(self, seed_map: bool, options: Mapping[str, Any]) -> None:
-        changed_cfg = False
+    def _ensure_map(self, options: Mapping[str, Any]) -> None:
+        """Apply pending settings and pick this episode's map (building it if needed)."""
         if self._pending is not None:
-            mode_changed = self._pending.mode != self.cfg.mode
-            terrain_changed = self._pending.terrain != self.cfg.terrain or self._fixed_map is not None
-            self.cfg = self._pending
+            new = self._pending
             self._pending = None
-            changed_cfg = True
-            if mode_changed:
+            if new.mode != self.cfg.mode:
                 self._teardown_physics()
                 self._rover = None
-            if terrain_changed:
+            if new.terrain != self.cfg.terrain:
                 self.hm = None
-        want_new = self.hm is None or "map_seed" in options or (self.cfg.new_map_each_reset and self._fixed_map is None)
-        if not want_new and not (changed_cfg and self._rover is None):
+            self.cfg = new
+        if self._fixed_map is not None:
+            if self.hm is not self._fixed_map:
+                check_fits(self._fixed_map, self.cfg)
+                self._install_map(self._fixed_map)
+            elif self._rover is None:
+                self._install_map(self.hm)
             return
-        if want_new:
-            if self._fixed_map is not None:
-                hm = self._fixed_map
-            else:
-                if "map_seed" in options:
-                    ms = int(options["map_seed"])
-                elif self._map_seed is not None and not self.cfg.new_map_each_reset:
-                    ms = self._map_seed
-                else:
-                    ms = int(self.np_random.integers(0, 2**31 - 1))
-                self._map_seed_used = ms
-                hm = build_heightmap(self.cfg.terrain, ms)
+        self._resets_on_map += 1
+        if options.get("map_seed") is not None:
+            ms = int(options["map_seed"])
+        elif self.hm is None:
+            ms = self._map_seed if self._map_seed is not None else int(self.np_random.integers(0, 2**31 - 1))
+        elif self.cfg.new_map_every and self._resets_on_map > self.cfg.new_map_every:
+            ms = int(self.np_random.integers(0, 2**31 - 1))
+        else:
+            ms = self.map_seed  # keep the current map
+        if self.hm is None or ms != self.map_seed:
+            hm = build_heightmap(self.cfg.terrain, ms)
             check_fits(hm, self.cfg)
+            self.map_seed = ms
+            self._resets_on_map = 1
             self._install_map(hm)
         elif self._rover is None:
             self._install_map(self.hm)
@@ -290,7 +296,7 @@ class LunarRoverEnv(gym.Env):
     def reset(self, *, seed: Optional[int] = None, options: Optional[Mapping[str, Any]] = None):
         super().reset(seed=seed)
         options = dict(options or {})
-        self._ensure_map(seed is not None, options)
+        self._ensure_map(options)
         self._reset_episode_fields()
         start, goal = self._sample_task()
         if "start" in options:

@@ -8,13 +8,20 @@ The fast path is a numba kernel: a 2D DDA over the grid with an exact ray-triang
 solve per cell, and a max-height pyramid ("maximum mipmap", Tevs et al. 2008) to
 skip blocks of cells the ray passes above. A PyBullet reference path
 (:meth:`Lidar.scan_reference`, :meth:`DepthCamera.frame_reference`) gives the same
-numbers through Bullet, for tests and for worlds where the height map is not at hand.
+numbers through ``rayTestBatch``, for tests and cross-checks. The two agree to
+micrometres except for rays that graze an edge within about 0.1 mm, which Bullet's
+point-in-triangle tolerance may count as a hit (a few in a million rays), and the
+reference works around a bug in Bullet's heightfield ray accelerator (see
+:func:`_bullet_first_crossing`); plain ``rayTestBatch`` misses many hits of rays
+that point upwards.
 
 Conventions shared by both sensors and both paths:
 
 * Pose: chassis position ``pos`` (3,) in world metres and rotation ``R`` (3, 3),
   body → world, body x forward, y left, z up. The sensor sits at
   ``pos + R @ (mount_forward_m, 0, mount_height_m)``.
+* The ray parameter is range [m] for the lidar and z-depth [m] (distance along the
+  optical axis) for the camera; the range limits apply to that parameter.
 * A ray is seen from the sensor origin on. Its return is the first crossing of the
   terrain surface; a return closer than ``range_min`` reads ``range_min`` (the
   terrain is opaque, so the beam *is* blocked there), a ray with no crossing within
@@ -44,8 +51,8 @@ __all__ = ["DepthCamera", "Lidar", "TerrainGrid", "terrain_grid"]
 
 # Shifts (log2 of the block side in cells) of the max-height pyramid levels above the
 # cells themselves: 4-, 16- and 64-cell blocks (1 m, 4 m, 16 m at 0.25 m cells).
-# Three levels measured fastest on scene2-like maps: finer steps add per-step overhead
-# near the ground, coarser ones skip too little of a 10-20 m ray.
+# On 200 m scene2-like maps one level was 1.6-2x slower per depth frame; two to five
+# levels (shifts 1-6) all came within noise of each other (±5 %).
 _LEVEL_SHIFTS = (2, 4, 6)
 
 # [m] slack on the global height culls, so rounding never cuts a ray short of a hit.
@@ -53,12 +60,13 @@ _Z_CULL_SLACK = 1e-3
 
 
 # ----------------------------------------------------------------------------- kernel
-# Kernel helpers take scalars only: an array argument costs numba an atomic
-# reference-count round trip per call, which in the per-ray loop cost more than the
-# tracing itself. So the grid walk, which reads the arrays, lives in _trace_batch.
+# The helpers take scalars only and are inlined: an array argument costs numba an
+# atomic reference-count round trip per call, which in the per-ray loop cost more
+# than the tracing itself, so the grid walk, which reads the arrays, lives in
+# _trace_batch.
 
 
-@njit(cache=True, fastmath=False)
+@njit(cache=True, fastmath=False, inline="always")
 def _ray_span(nx, ny, hmin, hmax, gx0, gy0, oz, vx, vy, dz, t_max):  # pragma: no cover - numba
     """[t0, t1] of a ray that can meet the terrain; t0 > t1 when it cannot.
 
@@ -102,7 +110,7 @@ def _ray_span(nx, ny, hmin, hmax, gx0, gy0, oz, vx, vy, dz, t_max):  # pragma: n
     return t0, t1
 
 
-@njit(cache=True, fastmath=False)
+@njit(cache=True, fastmath=False, inline="always")
 def _hit_cell(h00, h10, h01, h11, cx0, cy0, vx, vy, oz, dz, t, tb):  # pragma: no cover - numba
     """First crossing in [t, tb] of a ray with one cell's two triangles, or -1.
 
@@ -366,6 +374,16 @@ def _pose_buffer(pos: np.ndarray, R: np.ndarray, mount: np.ndarray, buf: np.ndar
     return buf
 
 
+def _check_out(out: np.ndarray, shape: tuple[int, ...]) -> None:
+    # The kernel writes through a flat view: a wrong dtype would make numba compile
+    # another specialisation, and a non-contiguous array would be written via a copy.
+    if out.dtype != np.float32 or out.shape != shape or not out.flags.c_contiguous:
+        raise ValueError(
+            f"out must be a C-contiguous float32 array of shape {shape}, got "
+            f"{out.dtype} {out.shape}{'' if out.flags.c_contiguous else ' (not contiguous)'}"
+        )
+
+
 def _sensor_origin(pos: np.ndarray, R: np.ndarray, mount: np.ndarray) -> np.ndarray:
     return np.asarray(pos, np.float64) + np.asarray(R, np.float64) @ mount
 
@@ -391,7 +409,7 @@ def _map_entry(hm: HeightMap, origin: np.ndarray, dirs: np.ndarray, t_max: float
 
 def _bullet_rays(client: int, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
     """Hit fraction of each segment ``starts → ends`` through ``rayTestBatch``; NaN for none."""
-    import pybullet as p
+    from .world import p  # imported there with its stdout banner silenced
 
     batch = int(getattr(p, "MAX_RAY_INTERSECTION_BATCH_SIZE", 16384))  # 16384 in PyBullet 3.2
     frac = np.full(len(starts), np.nan)
@@ -413,6 +431,11 @@ def _bullet_first_crossing(client: int, origin: np.ndarray, dirs: np.ndarray, t_
     included. Falling and level rays are unaffected, so a rising ray is cast
     backwards, from its far end to the sensor, which finds its last crossing; casting
     again from just before each crossing found walks back to the first one.
+
+    The same line's second test drops chunks that a ray leaves below the chunk's
+    lowest height while the grid y of its entry is below that height too; that needs
+    heights above the row index (tall positive DEM values), so compare on maps with
+    heights near zero (``with_heights(h - h.mean())``).
     """
     n = len(dirs)
     starts = np.broadcast_to(origin, (n, 3))
@@ -446,18 +469,24 @@ def _trace_reference(
     # beneath it) returns where it begins. Bullet would instead report where it comes
     # out, or nothing, so probe the surface height there with a vertical ray.
     t_start = _map_entry(hm, origin, dirs, t_max)
-    over = np.isfinite(t_start)
-    if over.any():
-        pts = origin + dirs[over] * t_start[over, None]
-        pts, inverse = np.unique(pts, axis=0, return_inverse=True)
-        lo, hi = float(hm.heights.min()), float(hm.heights.max())
-        top = np.column_stack([pts[:, :2], np.full(len(pts), hi + 1.0)])
-        bottom = np.column_stack([pts[:, :2], np.full(len(pts), lo - 1.0)])
-        frac = _bullet_rays(client, top, bottom)
-        surface = np.where(np.isnan(frac), -np.inf, top[:, 2] + frac * (bottom[:, 2] - top[:, 2]))
-        below = pts[:, 2] <= surface
-        idx = np.flatnonzero(over)[below[inverse.ravel()]]
-        t[idx] = np.maximum(t_start[idx], t_min)
+    idx = np.flatnonzero(np.isfinite(t_start) & (t_start > 0.0))  # rays entering from outside
+    pts = np.vstack([origin[None, :], origin + dirs[idx] * t_start[idx, None]])
+    lo, hi = float(hm.heights.min()), float(hm.heights.max())
+    # Entry points lie on the map's border, where a vertical probe can slip past the
+    # heightfield's edge: probe a hair (1e-6 cells) inside.
+    xmin, xmax, ymin, ymax = hm.extent
+    eps = 1e-6 * hm.cell
+    xy = np.column_stack([np.clip(pts[:, 0], xmin + eps, xmax - eps), np.clip(pts[:, 1], ymin + eps, ymax - eps)])
+    top = np.column_stack([xy, np.full(len(pts), hi + 1.0)])
+    bottom = np.column_stack([xy, np.full(len(pts), lo - 1.0)])
+    frac = _bullet_rays(client, top, bottom)
+    surface = np.where(np.isnan(frac), -np.inf, top[:, 2] + frac * (bottom[:, 2] - top[:, 2]))
+    below = pts[:, 2] <= surface  # [0]: the sensor origin
+    below[0] &= bool(hm.contains(origin[0], origin[1]))  # no terrain under an origin off the map
+    if below[0]:
+        t[t_start == 0.0] = max(0.0, t_min)
+    sub = idx[below[1:]]
+    t[sub] = np.maximum(t_start[sub], t_min)
     return t
 
 
@@ -474,6 +503,11 @@ class Lidar:
     Args:
         cfg: beams, field of view, range limits and mount.
         hm: the terrain; its max-height pyramid is built on first use and shared.
+
+    Attributes:
+        angles: (beams,) beam azimuths [rad] in the body x-y plane.
+        directions_body: (beams, 3) unit beam directions in the body frame.
+        mount: (3,) scan centre in the body frame [m].
     """
 
     def __init__(self, cfg: LidarConfig, hm: HeightMap) -> None:
@@ -495,6 +529,7 @@ class Lidar:
         )
         self.mount: np.ndarray = np.array([cfg.mount_forward_m, 0.0, cfg.mount_height_m])
         self._pose = np.empty((5, 3))
+        self._r_min, self._r_max = float(cfg.range_min_m), float(cfg.range_max_m)  # one kernel specialisation
 
     def origin(self, pos: np.ndarray, R: np.ndarray) -> np.ndarray:
         """World position (3,) of the scan centre."""
@@ -517,8 +552,10 @@ class Lidar:
         """
         if out is None:
             out = np.empty(self.cfg.beams, np.float32)
+        else:
+            _check_out(out, (self.cfg.beams,))
         pose = _pose_buffer(pos, R, self.mount, self._pose)
-        self._grid.trace(self.directions_body, pose, self.cfg.range_min_m, self.cfg.range_max_m, out)
+        self._grid.trace(self.directions_body, pose, self._r_min, self._r_max, out)
         return out
 
     def endpoints(self, pos: np.ndarray, R: np.ndarray, ranges: np.ndarray) -> np.ndarray:
@@ -553,6 +590,12 @@ class DepthCamera:
     Args:
         cfg: resolution, field of view, tilt, range limits and mount.
         hm: the terrain; its max-height pyramid is built on first use and shared.
+
+    Attributes:
+        directions_body: (height·width, 3) pixel directions in the body frame, row-major
+            from the top-left pixel, scaled to unit component along the optical axis.
+        axis_body: (3,) unit optical axis in the body frame.
+        mount: (3,) optical centre in the body frame [m].
     """
 
     def __init__(self, cfg: DepthConfig, hm: HeightMap) -> None:
@@ -581,6 +624,7 @@ class DepthCamera:
         self.axis_body: np.ndarray = axis
         self.mount: np.ndarray = np.array([cfg.mount_forward_m, 0.0, cfg.mount_height_m])
         self._pose = np.empty((5, 3))
+        self._r_min, self._r_max = float(cfg.range_min_m), float(cfg.range_max_m)  # one kernel specialisation
         self._scale = 255.0 / (cfg.range_max_m - cfg.range_min_m)
 
     def origin(self, pos: np.ndarray, R: np.ndarray) -> np.ndarray:
@@ -604,8 +648,10 @@ class DepthCamera:
         """
         if out is None:
             out = np.empty((self.cfg.height, self.cfg.width), np.float32)
+        else:
+            _check_out(out, (self.cfg.height, self.cfg.width))
         pose = _pose_buffer(pos, R, self.mount, self._pose)
-        self._grid.trace(self.directions_body, pose, self.cfg.range_min_m, self.cfg.range_max_m, out.reshape(-1))
+        self._grid.trace(self.directions_body, pose, self._r_min, self._r_max, out.reshape(-1))
         return out
 
     def frame_reference(self, client: int, pos: np.ndarray, R: np.ndarray) -> np.ndarray:

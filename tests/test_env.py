@@ -303,3 +303,16 @@ def test_physics_and_kinematic_agree_on_gentle_ground(slope):
     expect_pitch_p = math.degrees(math.atan(math.tan(math.radians(slope)) * math.cos(yp)))
     assert thk == pytest.approx(expect_pitch_k, abs=0.3)
     assert thp == pytest.approx(expect_pitch_p, abs=1.0)
+
+
+def test_map_seed_selects_and_new_map_every():
+    env = LunarRoverEnv("scene2", small=True, overrides={"new_map_every": 2})
+    env.reset(seed=0, options={"map_seed": 5})
+    a = env.hm
+    env.reset(seed=1, options={"map_seed": 5})
+    assert env.hm is a  # same seed: no rebuild; the map's second episode
+    env.reset(seed=2)
+    assert env.hm is not a and env.map_seed != 5  # every 2 resets: a fresh map
+    b = LunarRoverEnv("scene2", small=True)
+    b.reset(seed=0, options={"map_seed": 5})
+    np.testing.assert_array_equal(b.hm.heights, a.heights)

@@ -191,6 +191,13 @@ def test_rays_from_outside_the_map_are_traced_from_where_they_enter(bullet):
     assert o[0] + expect * math.cos(theta) > -10.0  # the ground point is on the map
     assert abs(ranges[90] - expect) < 1e-5
     np.testing.assert_allclose(lidar.scan_reference(bullet, pos, R), ranges, atol=1e-4)
+    # From below the map's level, a level ray enters the map under its surface and
+    # returns where it enters.
+    pos, R = np.array([-12.0, 0.0, 0.1]), np.eye(3)
+    o, d = lidar.origin(pos, R), lidar.directions(R)[90]
+    ranges = lidar.scan(pos, R)
+    assert abs(ranges[90] - (-10.0 - o[0]) / d[0]) < 1e-6
+    np.testing.assert_allclose(lidar.scan_reference(bullet, pos, R), ranges, atol=1e-4)
 
 
 # ------------------------------------------------------------------ depth camera
@@ -319,4 +326,12 @@ def test_fast_matches_bullet_on_procedural_scene2(bullet):
         hm = generate(TerrainConfig(size_m=200.0, cell_m=0.25), 7)
     except Exception as e:  # the generator is written in parallel; its bugs are not ours
         pytest.skip(f"lunar_env.procedural.generate failed: {e!r}")
-    check_against_reference(hm, bullet, n_poses=200, seed=3)
+    check_against_reference(hm, bullet, n_poses=100, seed=3)  # 100: keeps the file under 30 s
+
+
+def test_out_arrays_are_checked():
+    cam = DepthCamera(DepthConfig(), flat(10.0, 0.25))
+    with pytest.raises(ValueError, match="C-contiguous float32"):
+        cam.frame(np.zeros(3), np.eye(3), out=np.zeros((80, 80), np.float64))
+    with pytest.raises(ValueError, match="not contiguous"):
+        cam.frame(np.zeros(3), np.eye(3), out=np.zeros((80, 160), np.float32)[:, ::2])

@@ -1,0 +1,209 @@
+"""Agents on disk: slim policies (weights + metadata, no optimizer state) and checkpoints.
+
+A saved agent is a folder with ``agent.json`` (algorithm, network, preset, the
+observation and action spaces it was trained for, how it was made) and
+``policy.pt`` (the policy's ``state_dict``). Every write is atomic: a temporary file
+in the same folder, then ``os.replace``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+import os
+import subprocess
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+
+from .algos import PRESETS, make_model
+
+
+class AgentError(ValueError):
+    """An agent file is missing, corrupt, or made for another observation space."""
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def atomic_save_model(model, path: Path) -> None:
+    """SB3 ``model.save`` (optimizer state included, for resuming) written atomically."""
+    buf = io.BytesIO()
+    model.save(buf)
+    atomic_write_bytes(Path(path), buf.getvalue())
+
+
+def git_revision() -> str:
+    """The checkout's git revision (with ``-dirty``), or "unknown" outside a checkout."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        rev = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=5
+        )
+        if rev.returncode != 0:
+            return "unknown"
+        dirty = subprocess.run(
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True, text=True, timeout=5,
+        )
+        return rev.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def describe_space(space: gym.Space) -> Any:
+    """A JSON-able description of a space, compared on load."""
+    if isinstance(space, gym.spaces.Dict):
+        return {k: describe_space(v) for k, v in space.spaces.items()}
+    if isinstance(space, gym.spaces.Discrete):
+        return {"discrete": int(space.n)}
+    if isinstance(space, gym.spaces.Box):
+        return {"shape": list(space.shape), "dtype": str(space.dtype)}
+    return repr(space)
+
+
+class _SpacesEnv(gym.Env):
+    """Just the spaces: enough for SB3 to build a model whose weights we then load."""
+
+    def __init__(self, observation_space: gym.Space, action_space: gym.Space) -> None:
+        self.observation_space = observation_space
+        self.action_space = action_space
+
+    def reset(self, *, seed=None, options=None):  # pragma: no cover - never stepped
+        super().reset(seed=seed)
+        return self.observation_space.sample(), {}
+
+    def step(self, action):  # pragma: no cover - never stepped
+        return self.observation_space.sample(), 0.0, True, False, {}
+
+
+def save_policy(model, folder: Path, algo: str, preset_cfg, meta: dict[str, Any]) -> Path:
+    """Write ``policy.pt`` + ``agent.json`` into ``folder`` (weights only: a few MB)."""
+    folder = Path(folder)
+    buf = io.BytesIO()
+    th.save({k: v.detach().cpu() for k, v in model.policy.state_dict().items()}, buf)
+    atomic_write_bytes(folder / "policy.pt", buf.getvalue())
+    info = {
+        "format": "lunar-demo-agent/1",
+        "algo": algo,
+        "network": preset_cfg.network,
+        "preset": dataclasses.asdict(preset_cfg),
+        "observation_space": describe_space(model.observation_space),
+        "action_space": describe_space(model.action_space),
+        **meta,
+    }
+    atomic_write_text(folder / "agent.json", json.dumps(info, indent=2, default=_json_default) + "\n")
+    return folder
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, (np.generic,)):
+        return o.item()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(type(o).__name__)
+
+
+class PolicyAgent:
+    """A trained PPO/DQN policy acting greedily (deterministic) in an env."""
+
+    def __init__(self, model, info: dict[str, Any], name: str) -> None:
+        self.model = model
+        self.info = info
+        self.name = name
+        self.algo = info.get("algo", "?")
+
+    def reset(self, env) -> None:  # noqa: D401 - nothing to plan
+        """Called at each episode start (policies keep no state)."""
+
+    def act(self, obs, env=None) -> int:
+        action, _ = self.model.predict(obs, deterministic=True)
+        return int(action)
+
+
+def read_agent_info(folder: Path) -> dict[str, Any]:
+    folder = Path(folder)
+    meta = folder / "agent.json"
+    if not meta.is_file():
+        raise AgentError(f"{folder} is not a saved agent: it has no agent.json (train one with `lunar-demo train`)")
+    try:
+        return json.loads(meta.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as exc:
+        raise AgentError(f"{meta} is unreadable or corrupt ({exc}); retrain or restore the agent") from None
+
+
+def load_policy(folder: Path, observation_space: gym.Space, action_space: gym.Space, name: str | None = None) -> PolicyAgent:
+    """Load a saved agent for an env with these spaces.
+
+    Raises:
+        AgentError: missing/corrupt files, or spaces that differ from the agent's (both named).
+    """
+    folder = Path(folder)
+    info = read_agent_info(folder)
+    want_obs, want_act = describe_space(observation_space), describe_space(action_space)
+    if info.get("observation_space") != want_obs or info.get("action_space") != want_act:
+        raise AgentError(
+            f"agent {folder} was trained for observation space {json.dumps(info.get('observation_space'))} "
+            f"and action space {json.dumps(info.get('action_space'))}, but this env has observation space "
+            f"{json.dumps(want_obs)} and action space {json.dumps(want_act)}; use an agent trained for this "
+            "env's sensors, or retrain"
+        )
+    algo = info.get("algo")
+    if algo not in PRESETS:
+        raise AgentError(f"agent {folder}: unknown algorithm {algo!r} in agent.json")
+    cls = type(next(iter(PRESETS[algo].values())))
+    fields = {f.name for f in dataclasses.fields(cls)}
+    cfg = cls(**{k: v for k, v in info.get("preset", {}).items() if k in fields})
+    if algo == "dqn":
+        cfg = dataclasses.replace(cfg, buffer_size=1, learning_starts=0)  # no replay memory to act
+    model = make_model(algo, cfg, _SpacesEnv(observation_space, action_space), seed=0, device="cpu")
+    try:
+        state = th.load(folder / "policy.pt", map_location="cpu", weights_only=True)
+        model.policy.load_state_dict(state)
+    except FileNotFoundError:
+        raise AgentError(f"agent {folder} has no policy.pt; retrain or restore it") from None
+    except (RuntimeError, OSError, EOFError, Exception) as exc:  # noqa: BLE001 - torch raises many kinds
+        raise AgentError(f"agent {folder}: policy.pt does not load ({str(exc).splitlines()[0]})") from None
+    model.policy.set_training_mode(False)
+    return PolicyAgent(model, info, name or folder.name)
+
+
+def list_agents(*roots: Path) -> dict[str, Path]:
+    """Saved agents under these folders (name → folder), for the viewer and CLI."""
+    found: dict[str, Path] = {}
+    for root in roots:
+        root = Path(root)
+        if not root.is_dir():
+            continue
+        for meta in sorted(root.glob("*/agent.json")):
+            found.setdefault(meta.parent.name, meta.parent)
+    return found
+
+
+def shipped_agents_dir() -> Path:
+    from importlib import resources
+
+    return Path(str(resources.files("assets").joinpath("agents")))
+

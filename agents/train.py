@@ -1,0 +1,367 @@
+"""Curriculum training (paper §4.5, Figure 6): PPO or DQN through stages, promoting on success.
+
+Reads top to bottom: build the vectorised env on the first stage → build (or resume)
+the model → ``model.learn`` with a callback that logs episodes, promotes to the next
+stage when the success rate over a window reaches a threshold (or the stage's share
+of the budget is spent), and checkpoints atomically. Stage changes go through
+``VecEnv.env_method("set_stage", ...)`` and apply at each env's next reset.
+
+A run folder holds:
+- ``agent.json`` + ``policy.pt``: the final policy, weights only (what ships);
+- ``after_<stage>/``: the policy as it left each stage;
+- ``checkpoint/model.zip`` + ``progress.json``: the full state for ``--resume``;
+- ``config.yaml``: the resolved settings of every stage, the preset, the command and
+  the git revision; ``episodes.csv``: one row per training episode (Figure 7);
+- ``tb/``: TensorBoard logs.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Optional
+
+import numpy as np
+import yaml
+from stable_baselines3.common.callbacks import BaseCallback
+
+from .algos import ALGO_CLASSES, make_model, preset, transition_bytes
+from .metrics import EPISODE_KEYS, EpisodeStats
+from .store import atomic_save_model, atomic_write_text, git_revision, save_policy
+
+
+class TrainError(ValueError):
+    """Bad training input (unknown stage, impossible budget, a run folder in the way)."""
+
+
+@dataclass
+class TrainSpec:
+    """What ``lunar-demo train`` was asked to do (saved in the run folder)."""
+
+    algo: str = "ppo"
+    stages: list[str] = field(default_factory=lambda: ["scene1", "scene2", "scene3"])
+    timesteps: int = 100_000  # total env steps over all stages
+    preset: str = "fast"
+    network: Optional[str] = None  # override the preset's network ("paper" | "light")
+    n_envs: Optional[int] = None  # override the preset's env count
+    seed: int = 0
+    out: str = "runs/ppo"
+    mode: str = "kinematic"  # dynamics for training
+    small: bool = False  # the stages' small variants
+    promote_at: float = 0.9  # success rate over the window that promotes
+    window: int = 50  # episodes in the promotion window
+    new_map_every: int = 10  # fresh procedural map every N resets (generalisation)
+    checkpoint_every: int = 20_000  # [steps]
+    max_buffer_gb: float = 4.0  # refuse DQN replay buffers larger than this
+    overrides: dict[str, Any] = field(default_factory=dict)  # env settings for every stage
+    command: str = ""
+    device: str = "auto"
+
+
+@dataclass
+class TrainState:
+    """Progress through the curriculum (``progress.json``)."""
+
+    stage_index: int = 0
+    timesteps: int = 0
+    stage_start: int = 0  # timestep at which the current stage began
+    episodes: int = 0
+    promotions: list[dict[str, Any]] = field(default_factory=list)
+    wall_s: float = 0.0
+    done: bool = False
+
+
+def _stage_budget(spec: TrainSpec, index: int) -> int:
+    """Timesteps a stage may use before it is promoted on budget (an equal share)."""
+    return int(math.ceil(spec.timesteps / len(spec.stages)))
+
+
+def _env_factory(stage: str, mode: str, small: bool, overrides: dict[str, Any], seed: int):
+    def make():
+        # Workers ignore Ctrl-C: the trainer saves and closes them itself.
+        if threading.current_thread() is threading.main_thread():
+            try:
+                signal.signal(signal.SIGINT, signal.SIG_IGN)
+            except ValueError:
+                pass
+        from lunar_env.env import LunarRoverEnv
+
+        env = LunarRoverEnv(stage, mode=mode, small=small, overrides=overrides or None)
+        env.reset(seed=seed)
+        return env
+
+    return make
+
+
+def make_vec_env(spec: TrainSpec, stage: str, n_envs: int):
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
+
+    ov = {"new_map_every": spec.new_map_every, **spec.overrides}
+    fns = [_env_factory(stage, spec.mode, spec.small, ov, spec.seed + 1000 * i) for i in range(n_envs)]
+    if n_envs > 1:
+        vec = SubprocVecEnv(fns, start_method="forkserver")
+    else:
+        # in-process env keeps Ctrl-C for the trainer: don't ignore SIGINT here
+        from lunar_env.env import LunarRoverEnv
+
+        vec = DummyVecEnv([lambda: LunarRoverEnv(stage, mode=spec.mode, small=spec.small, overrides=ov)])
+    vec = VecMonitor(vec)
+    vec.seed(spec.seed)
+    return vec
+
+
+class CurriculumCallback(BaseCallback):
+    """Episode log, promotion, checkpoints, progress reports and stopping."""
+
+    def __init__(self, spec: TrainSpec, state: TrainState, out: Path, model_meta: dict[str, Any],
+                 progress: Optional[Callable[[dict[str, Any]], None]], stop: Optional[threading.Event],
+                 preset_cfg) -> None:
+        super().__init__()
+        self.spec, self.state, self.out = spec, state, out
+        self.meta = model_meta
+        self.progress_fn, self.stop = progress, stop
+        self.preset_cfg = preset_cfg
+        self.window: list[bool] = []
+        self.stats: list[EpisodeStats] = []
+        self.t_last_report = 0.0
+        self.t_start = time.perf_counter()
+        self.steps_at_start = 0
+        self.last_ckpt = state.timesteps
+        self.recent: list[dict[str, Any]] = []
+        csv_path = out / "episodes.csv"
+        new = not csv_path.exists()
+        self._csv_file = open(csv_path, "a", newline="")
+        self._csv = csv.writer(self._csv_file)
+        if new:
+            self._csv.writerow(["timesteps", "stage", *EPISODE_KEYS])
+
+    # -- SB3 hooks
+    def _on_training_start(self) -> None:
+        self.stats = [EpisodeStats() for _ in range(self.training_env.num_envs)]
+        self.steps_at_start = self.model.num_timesteps
+        self.t_start = time.perf_counter()
+
+    def _on_step(self) -> bool:
+        infos, dones, rewards = self.locals["infos"], self.locals["dones"], self.locals["rewards"]
+        self.state.timesteps = int(self.model.num_timesteps)
+        stage = self.spec.stages[self.state.stage_index]
+        for i, (info, done) in enumerate(zip(infos, dones)):
+            if "position" not in info:
+                continue
+            self.stats[i].add(info, float(rewards[i]))
+            if done:
+                final = info  # SB3 puts the last step's info here (terminal obs aside)
+                rec = self.stats[i].finish(final)
+                self.stats[i].start(None)
+                self._log_episode(stage, rec)
+        if self._should_promote():
+            self._promote()
+        if self.state.timesteps - self.last_ckpt >= self.spec.checkpoint_every:
+            self.save_checkpoint()
+        now = time.perf_counter()
+        if self.progress_fn and now - self.t_last_report > 0.5:
+            self.t_last_report = now
+            self.progress_fn(self.report())
+        if self.stop is not None and self.stop.is_set():
+            return False
+        return True
+
+    def _on_training_end(self) -> None:
+        self._csv_file.flush()
+
+    # -- internals
+    def _log_episode(self, stage: str, rec: dict[str, Any]) -> None:
+        self.state.episodes += 1
+        self.window.append(rec["success"])
+        self.window = self.window[-self.spec.window:]
+        self._csv.writerow([self.state.timesteps, stage, *[rec[k] for k in EPISODE_KEYS]])
+        rec = {**rec, "stage": stage, "timesteps": self.state.timesteps}
+        self.recent.append(rec)
+        self.recent = self.recent[-500:]
+        self.logger.record_mean("curriculum/success_rate", float(rec["success"]))
+        self.logger.record_mean("curriculum/slip_rate_model", rec["slip_rate_model"])
+        self.logger.record_mean("curriculum/path_length_m", rec["path_length_m"])
+        self.logger.record("curriculum/stage_index", self.state.stage_index)
+
+    def success_rate(self) -> float:
+        return float(np.mean(self.window)) if self.window else 0.0
+
+    def _should_promote(self) -> bool:
+        if self.state.stage_index >= len(self.spec.stages) - 1:
+            return False
+        on_success = len(self.window) >= self.spec.window and self.success_rate() >= self.spec.promote_at
+        on_budget = self.state.timesteps - self.state.stage_start >= _stage_budget(self.spec, self.state.stage_index)
+        if on_success or on_budget:
+            self._reason = "success" if on_success else "budget"
+            return True
+        return False
+
+    def _promote(self) -> None:
+        old = self.spec.stages[self.state.stage_index]
+        self.save_policy_snapshot(self.out / f"after_{old}", old)
+        self.state.promotions.append({
+            "from": old, "to": self.spec.stages[self.state.stage_index + 1], "timesteps": self.state.timesteps,
+            "success_rate": self.success_rate(), "reason": self._reason,
+        })
+        self.state.stage_index += 1
+        self.state.stage_start = self.state.timesteps
+        new = self.spec.stages[self.state.stage_index]
+        ov = {"new_map_every": self.spec.new_map_every, **self.spec.overrides}
+        self.training_env.env_method("set_stage", new, small=self.spec.small, **ov)
+        self.window = []
+        if self.progress_fn:
+            self.progress_fn({**self.report(), "event": f"promoted {old} → {new} ({self._reason})"})
+
+    def save_policy_snapshot(self, folder: Path, stage: str) -> None:
+        meta = {**self.meta, "stage": stage, "timesteps": self.state.timesteps,
+                "wall_s": self.state.wall_s + time.perf_counter() - self.t_start}
+        save_policy(self.model, folder, self.spec.algo, self.preset_cfg, meta)
+
+    def save_checkpoint(self) -> None:
+        ck = self.out / "checkpoint"
+        ck.mkdir(parents=True, exist_ok=True)
+        atomic_save_model(self.model, ck / "model.zip")
+        self.last_ckpt = self.state.timesteps
+        self._csv_file.flush()
+        write_state(self.out, self.state, extra_wall=time.perf_counter() - self.t_start)
+
+    def report(self) -> dict[str, Any]:
+        el = max(time.perf_counter() - self.t_start, 1e-9)
+        logger_vals = getattr(self.model.logger, "name_to_value", {})
+        return {
+            "timesteps": self.state.timesteps,
+            "total": self.spec.timesteps,
+            "stage": self.spec.stages[self.state.stage_index],
+            "episodes": self.state.episodes,
+            "success_rate": self.success_rate(),
+            "fps": (self.model.num_timesteps - self.steps_at_start) / el,
+            "loss": logger_vals.get("train/loss"),
+        }
+
+
+def write_state(out: Path, state: TrainState, extra_wall: float = 0.0) -> None:
+    d = dataclasses.asdict(state)
+    d["wall_s"] = state.wall_s + extra_wall
+    atomic_write_text(out / "progress.json", json.dumps(d, indent=2) + "\n")
+
+
+def _resolved_config(spec: TrainSpec, preset_cfg) -> dict[str, Any]:
+    from curricula import load_stage
+    from lunar_env.config import to_dict
+
+    ov = {"new_map_every": spec.new_map_every, **spec.overrides}
+    return {
+        "spec": dataclasses.asdict(spec),
+        "preset": dataclasses.asdict(preset_cfg),
+        "stages": {s: to_dict(load_stage(s, small=spec.small, overrides=ov)) for s in spec.stages},
+        "git_revision": git_revision(),
+        "command": spec.command,
+        "python": sys.version.split()[0],
+    }
+
+
+def train(spec: TrainSpec, resume: bool = False, progress: Optional[Callable[[dict[str, Any]], None]] = None,
+          stop: Optional[threading.Event] = None) -> dict[str, Any]:
+    """Train through ``spec.stages``; returns the summary written to ``train.json``.
+
+    Raises:
+        TrainError: bad stage names, a non-empty run folder without ``resume``, or a
+            replay buffer over ``max_buffer_gb``.
+        KeyboardInterrupt: after saving a checkpoint (resume with ``resume=True``).
+    """
+    from curricula import load_stage
+
+    out = Path(spec.out)
+    if resume:
+        saved = out / "config.yaml"
+        if not (out / "progress.json").is_file() or not saved.is_file():
+            raise TrainError(f"{out} holds no resumable run (no progress.json/config.yaml); start one without --resume")
+        old = yaml.safe_load(saved.read_text())["spec"]
+        spec = TrainSpec(**{**old, "out": str(out), "command": spec.command or old.get("command", "")})
+        st = json.loads((out / "progress.json").read_text())
+        state = TrainState(**st)
+        if state.done or state.timesteps >= spec.timesteps:
+            raise TrainError(f"the run in {out} already finished {state.timesteps} of {spec.timesteps} steps")
+    else:
+        if out.exists() and any(out.iterdir()):
+            raise TrainError(f"run folder {out} is not empty; choose another --out, or pass --resume {out} to continue it")
+        state = TrainState()
+    for s in spec.stages:
+        load_stage(s, small=spec.small)  # unknown stages fail here, with the list of valid ones
+    if spec.timesteps < 1:
+        raise TrainError("--timesteps must be at least 1")
+
+    overrides = {k: v for k, v in (("network", spec.network), ("n_envs", spec.n_envs)) if v is not None}
+    pcfg = preset(spec.algo, spec.preset, **overrides)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "tb").mkdir(exist_ok=True)
+    atomic_write_text(out / "config.yaml", yaml.safe_dump(_resolved_config(spec, pcfg), sort_keys=False))
+
+    stage = spec.stages[state.stage_index]
+    vec = make_vec_env(spec, stage, pcfg.n_envs)
+    try:
+        if spec.algo == "dqn":
+            need = pcfg.buffer_size * transition_bytes(vec.observation_space) / 2**30
+            if need > spec.max_buffer_gb:
+                raise TrainError(
+                    f"DQN replay buffer of {pcfg.buffer_size} transitions needs {need:.1f} GB "
+                    f"(> --max-buffer-gb {spec.max_buffer_gb}); lower buffer_size or raise the limit"
+                )
+        if resume:
+            model = ALGO_CLASSES[spec.algo].load(out / "checkpoint" / "model.zip", env=vec, device=spec.device,
+                                                 tensorboard_log=str(out / "tb"))
+        else:
+            model = make_model(spec.algo, pcfg, vec, spec.seed, tensorboard_log=str(out / "tb"), device=spec.device)
+        meta = {"command": spec.command, "git_revision": git_revision(), "stages": spec.stages,
+                "mode": spec.mode, "seed": spec.seed, "preset_name": spec.preset}
+        cb = CurriculumCallback(spec, state, out, meta, progress, stop, pcfg)
+        t0 = time.perf_counter()
+        steps0 = int(model.num_timesteps)
+        interrupted = False
+        try:
+            model.learn(total_timesteps=spec.timesteps - state.timesteps, callback=cb,
+                        reset_num_timesteps=not resume, tb_log_name="run", progress_bar=False)
+        except KeyboardInterrupt:
+            interrupted = True
+        state.timesteps = int(model.num_timesteps)
+        elapsed = time.perf_counter() - t0
+        cb.t_start = time.perf_counter()  # wall time is now in `elapsed`
+        state.wall_s += elapsed
+        stopped = stop is not None and stop.is_set()
+        state.done = not interrupted and not stopped and state.timesteps >= spec.timesteps
+        ck = out / "checkpoint"
+        ck.mkdir(exist_ok=True)
+        atomic_save_model(model, ck / "model.zip")
+        write_state(out, state)
+        last = spec.stages[state.stage_index]
+        cb.save_policy_snapshot(out / f"after_{last}", last)
+        meta_final = {**meta, "stage": last, "timesteps": state.timesteps, "wall_s": state.wall_s,
+                      "promotions": state.promotions}
+        save_policy(model, out, spec.algo, pcfg, meta_final)
+        cb._csv_file.close()
+        summary = {
+            "out": str(out), "algo": spec.algo, "preset": spec.preset, "network": pcfg.network,
+            "timesteps": state.timesteps, "total": spec.timesteps, "episodes": state.episodes,
+            "stage": last, "promotions": state.promotions, "wall_s": state.wall_s,
+            "fps": (state.timesteps - steps0) / max(elapsed, 1e-9),
+            "done": state.done, "interrupted": interrupted, "stopped": stopped,
+            "success_rate_window": cb.success_rate(),
+        }
+        atomic_write_text(out / "train.json", json.dumps(summary, indent=2) + "\n")
+        if interrupted:
+            raise KeyboardInterrupt(summary)
+        return summary
+    finally:
+        try:
+            vec.close()
+        except Exception:  # noqa: BLE001 - workers may already be gone after Ctrl-C
+            pass
