@@ -8,7 +8,7 @@ region". Here that is three steps, each a function that can be tested alone:
    map (True = the rover's centre may be there): slope, detrended roughness and step
    height thresholds, inflated by the rover's footprint, the map edge kept clear;
 2. :func:`astar` searches an 8-connected grid for the shortest (optionally slope-
-   weighted) path, with a compiled (numba) core so a 4 M-cell map takes about a second;
+   weighted) path, with a compiled (numba) core: a 4 M-cell map in well under a second;
 3. :func:`plan` ties them together in world coordinates, snaps a start or goal that lies
    on a blocked cell, and shortcuts the staircase grid path by line of sight.
 
@@ -31,6 +31,7 @@ from typing import Any, Optional, Sequence
 import numpy as np
 from numba import njit
 
+from lunar_env.env import ACTIONS
 from lunar_env.terrain import HeightMap
 
 __all__ = [
@@ -40,6 +41,7 @@ __all__ = [
     "PlanningGrid",
     "TraversabilityConfig",
     "astar",
+    "hazards",
     "plan",
     "planning_grid",
     "traversability",
@@ -61,8 +63,9 @@ class TraversabilityConfig:
     # the rover's pitch and roll swinging on rough ground and in turns.
     max_slope_deg: float = 15.0  # [deg] steeper cells are blocked
     # Residual height std about the local best-fit plane (so a smooth slope is not
-    # "rough"): a 0.5 m rock 0.25 m high scores ≈ 0.10 m over a 1 m window, scene2's
-    # fBm (0.03 m std, mostly long wavelengths) well under 0.02 m.
+    # "rough"). Scene2's fBm and relief alone score at most 0.012 m; a 0.7 m rock
+    # (0.35 m high) over 0.08 m. Single rocks under ~0.7 m are caught by the
+    # step height and slope tests instead; roughness adds rock clusters and rubble.
     max_roughness_m: float = 0.08  # [m] rougher cells are blocked
     roughness_window_m: float = 1.0  # [m] side of the window roughness is measured over (≈ 2 rover lengths)
     # Max |height difference| to any of the 8 neighbouring cells: catches rock edges and
@@ -426,7 +429,8 @@ def _line_ok(free, cost, use_cost, i0, j0, i1, j1, cell, budget):
     Walks every cell the segment passes through (a supercover line, in exact integer
     arithmetic); where it passes exactly through a cell corner both side cells must be
     free, the same rule as the search's diagonal steps. With ``use_cost`` the segment's
-    cost, length × (1 + mean cell cost), must not exceed ``budget``.
+    cost, length × (1 + mean over the walk's steps of (c_a + c_b) / 2), the search's
+    edge rule spread evenly along it, must not exceed ``budget`` (the grid path's cost).
     """
     nx_ = abs(i1 - i0)
     ny_ = abs(j1 - j0)
@@ -434,8 +438,9 @@ def _line_ok(free, cost, use_cost, i0, j0, i1, j1, cell, budget):
     sy = 1 if j1 > j0 else -1
     i, j = i0, j0
     ix, iy = 0, 0
-    csum = cost[j, i] if use_cost else 0.0
-    nc = 1
+    cprev = cost[j, i] if use_cost else 0.0
+    csum = 0.0  # Σ over the walk's steps of (c_prev + c_next) / 2, as the search's edges
+    nc = 0
     while ix < nx_ or iy < ny_:
         a = (1 + 2 * ix) * ny_
         b = (1 + 2 * iy) * nx_
@@ -455,11 +460,12 @@ def _line_ok(free, cost, use_cost, i0, j0, i1, j1, cell, budget):
         if not free[j, i]:
             return False
         if use_cost:
-            csum += cost[j, i]
+            csum += 0.5 * (cprev + cost[j, i])
+            cprev = cost[j, i]
             nc += 1
-    if use_cost:
+    if use_cost and nc > 0:
         length = cell * math.sqrt(nx_ * nx_ + ny_ * ny_)
-        return length * (1.0 + csum / nc) <= budget * (1.0 + 1e-9)
+        return length * (1.0 + csum / nc) <= budget * (1.0 + 1e-6)
     return True
 
 
@@ -501,9 +507,12 @@ def _as_grid(trav: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(t)
 
 
+_NO_COST = np.zeros((1, 1), np.float32)  # the numba kernels' stand-in when use_cost is False
+
+
 def _cost_arg(cost: Optional[np.ndarray], shape: tuple[int, ...]) -> tuple[np.ndarray, bool]:
     if cost is None:
-        return np.zeros((1, 1), np.float32), False
+        return _NO_COST, False
     c = np.ascontiguousarray(cost, dtype=np.float32)
     if c.shape != shape:
         raise PlanningError(f"cost shape {c.shape} differs from the traversability map's {shape}")
@@ -683,21 +692,32 @@ class AStarAgent:
         while not done:
             obs, r, term, trunc, info = env.step(agent.predict(obs, env))
 
-    Steering: the target is the path point ``lookahead_m`` of arc length past the point
-    of the path closest to the rover; pure pursuit asks for curvature κ = 2 sin(e)/L
-    (e the heading error to the target, L its distance), the hardest turn when the target
-    is behind. The action whose κ = ω/v is nearest wins, ties going to 1 m/s. Where the
-    rover has less than ``open_clearance_m`` of free ground around it the tight 0.5 m/s
-    turns (radius 0.5 m) are allowed; in the open only 1 m/s actions are used, since a
-    radius-1 m turn fits and costs no time (scene1's T = 100 steps for 20 m leaves
-    almost none). If the rover ends up more than ``replan_m`` off the path, it replans
-    from where it is.
+    Steering, each step:
+
+    1. Re-shortcut from where the rover is: head for the farthest waypoint ahead that is
+       in line of sight on the traversability grid (after a turn or a drift the rover
+       goes straight for the next corner instead of back onto the old segment).
+    2. Target the point ``lookahead_m`` along that polyline; e = heading error to it.
+    3. |e| > ``hard_turn_rad``: the hardest turn, |ω| = 1 rad/s, at 1 m/s (radius 1 m)
+       where ``open_clearance_m`` of free ground is around the rover, at 0.5 m/s
+       (radius 0.5 m) when the turn is sharp (|e| > ``sharp_turn_rad``) in a tight spot.
+       Turning slowly in the open would waste steps: scene1's T = 100 steps for 20 m
+       leaves one to spare for a start facing 100° away.
+    4. Otherwise pure pursuit: the 1 m/s action whose curvature ω/v is nearest the arc
+       through the target, κ = 2 sin(e)/L.
+
+    If nothing ahead is in sight (the rover clipped a hazard's inflation zone) it keeps
+    to the last line it had in sight, and replans from where it is when more than
+    ``replan_m`` off it. When no path exists at all and ``fallback`` is on, it records
+    why in :attr:`plan_error` and heads straight for the goal, so the evaluator scores
+    the episode (a failure, usually) rather than crashing.
 
     Attributes:
         name: "astar".
-        path: the current :class:`Path` (None before ``reset``).
+        path: the current :class:`Path` (None before ``reset`` or when planning failed).
         path_xy: its (N, 2) waypoints, for drawing.
         replans: how many times this episode the path was replanned.
+        plan_error: why planning failed this episode, or None.
     """
 
     name = "astar"
@@ -710,6 +730,7 @@ class AStarAgent:
         sharp_turn_rad: float = 0.8,
         open_clearance_m: float = 2.0,
         replan_m: float = 2.0,
+        fallback: bool = True,
     ) -> None:
         if not lookahead_m > 0:
             raise ValueError(f"lookahead_m must be positive, got {lookahead_m}")
@@ -719,6 +740,8 @@ class AStarAgent:
         self.sharp_turn_rad = float(sharp_turn_rad)
         self.open_clearance_m = float(open_clearance_m)
         self.replan_m = float(replan_m)
+        self.fallback = bool(fallback)
+        self.plan_error: Optional[str] = None
         self.path: Optional[Path] = None
         self.path_xy: np.ndarray = np.zeros((0, 2))
         self.replans = 0
@@ -730,28 +753,51 @@ class AStarAgent:
         self._steps = 0  # predict() calls this episode
         self._replan_at = -(10**9)  # step of the last replanning attempt
         # The 1 m/s Table-1 actions as (k, κ = ω / v): pure pursuit's choices.
-        from lunar_env.env import ACTIONS
-
         self._fast = tuple((k, w / v) for k, (v, w) in enumerate(ACTIONS) if v == 1.0)
+        # The hardest turns, keyed by (slow, left).
+        self._hard = {(v < 1.0, w > 0): k for k, (v, w) in enumerate(ACTIONS) if abs(w) == 1.0}
 
     # ------------------------------------------------------------------ planning
-    def reset(self, env: Any) -> Path:
-        """Plan on ``env.hm`` from the rover's position to ``env.goal`` (call after env.reset)."""
+    def reset(self, env: Any) -> Optional[Path]:
+        """Plan on ``env.hm`` from the rover's position to ``env.goal`` (call after env.reset).
+
+        Returns:
+            The planned :class:`Path`, or None when planning failed and ``fallback`` is
+            on: then :attr:`plan_error` says why and the rover heads straight for the
+            goal, so the episode ends (and is scored) like any other failure.
+
+        Raises:
+            PlanningError: planning failed and ``fallback`` is off.
+        """
+        env = getattr(env, "unwrapped", env)  # gym.make() wrappers do not forward hm/goal
         self._env = env
         self.replans = 0
+        self.plan_error = None
         self._steps = 0
         self._replan_at = -(10**9)
         self._grid = planning_grid(env.hm, self.cfg)
-        return self._plan_from(env.state_rover.position[:2], env)
+        start = np.asarray(env.state_rover.position[:2], dtype=np.float64)
+        try:
+            return self._plan_from(start, env)
+        except PlanningError as exc:
+            if not self.fallback:
+                raise
+            self.plan_error = str(exc)
+            self._set_path(np.array([start, np.asarray(env.goal, dtype=np.float64)]), None)
+            return None
 
     def _plan_from(self, xy: np.ndarray, env: Any) -> Path:
-        self.path = plan(env.hm, xy, env.goal, self.cfg)
-        self.path_xy = self.path.waypoints
+        path = plan(env.hm, xy, env.goal, self.cfg)
+        self._set_path(path.waypoints, path)
+        return path
+
+    def _set_path(self, waypoints: np.ndarray, path: Optional[Path]) -> None:
         assert self._grid is not None
-        self._wp_ij = np.array([self._grid.index_of_xy(x, y) for x, y in self.path_xy], np.int64)
+        self.path = path
+        self.path_xy = waypoints
+        self._wp_ij = np.array([self._grid.index_of_xy(x, y) for x, y in waypoints], np.int64)
         self._next = 1
-        self._anchor = self.path_xy[0]
-        return self.path
+        self._anchor = waypoints[0]
 
     # ------------------------------------------------------------------ control
     def _visible_ahead(self, p: np.ndarray) -> int:
@@ -768,18 +814,24 @@ class AStarAgent:
         i0, j0 = grid.index_of_xy(p[0], p[1])
         wp = self._wp_ij
         last = len(wp) - 1 if grid.cost is None else min(self._next, len(wp) - 1)
-        c, use_cost = _cost_arg(None, grid.shape)
         for k in range(last, self._next - 1, -1):
-            if _line_ok(grid.free, c, False, i0, j0, int(wp[k, 0]), int(wp[k, 1]), grid.cell, 0.0):
+            if _line_ok(grid.free, _NO_COST, False, i0, j0, int(wp[k, 0]), int(wp[k, 1]), grid.cell, 0.0):
                 return k
         return -1
 
     def predict(self, obs: Any = None, env: Any = None) -> int:
-        """The Table-1 action (an int in [0, 9]) that tracks the path from the rover's state."""
-        env = env if env is not None else self._env
-        if env is None or self.path is None:
-            raise RuntimeError("call AStarAgent.reset(env) after env.reset() before predict()")
-        if env is not self._env or self._grid is None:
+        """The Table-1 action (an int in [0, 9]) that tracks the path from the rover's state.
+
+        Args:
+            obs: the env's observation (unused: the follower reads ``env.state_rover``).
+            env: the env being driven; may be left out after :meth:`reset`. A new env, or
+                the first step of a new episode (``env.step_count == 0``) that
+                :meth:`reset` was not called for, plans afresh first.
+        """
+        env = getattr(env, "unwrapped", env) if env is not None else self._env
+        if env is None:
+            raise RuntimeError("pass the env to predict(obs, env), or call AStarAgent.reset(env) first")
+        if env is not self._env or self._grid is None or (env.step_count == 0 and self._steps > 0):
             self.reset(env)
         self._steps += 1
         st = env.state_rover
@@ -810,15 +862,15 @@ class AStarAgent:
             # Big error: the hardest turn. Radius 1 m (1 m/s) where there is room for it,
             # radius 0.5 m (0.5 m/s) for a sharp turn in a tight spot.
             tight = abs(e) > self.sharp_turn_rad and grid.clearance_m()[j, i] < self.open_clearance_m
-            return (5 if tight else 0) + (0 if e > 0 else 4)
+            return self._hard[(bool(tight), e > 0)]
         # Small error: pure pursuit, the arc through the target, κ = 2 sin(e) / L, and
-        # the 1 m/s action of nearest curvature (|κ| ≤ 2 sin(hard_turn_rad) / L here).
+        # the 1 m/s action of nearest curvature.
         kappa = 2.0 * math.sin(e) / dist
         return int(min(self._fast, key=lambda a: abs(a[1] - kappa))[0])
 
     def _replan(self, p: np.ndarray, env: Any) -> bool:
-        # At most once every REPLAN_COOLDOWN steps: a replan on a 4 M-cell map takes a
-        # second, and one that fails would otherwise be retried every step.
+        # At most once every REPLAN_COOLDOWN steps: a replan on a 4 M-cell map can take
+        # half a second, and one that fails would otherwise be retried every step.
         if self._steps - self._replan_at < REPLAN_COOLDOWN:
             return False
         self._replan_at = self._steps

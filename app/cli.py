@@ -202,15 +202,22 @@ def train(
     """Train PPO or DQN through curriculum stages; checkpoints, TensorBoard, Ctrl-C saves."""
     from agents.train import TrainSpec, train as run_train
 
-    command = "lunar-demo " + " ".join(sys.argv[1:])
     if resume is not None:
-        spec = TrainSpec(out=str(resume), command=command)
+        spec = TrainSpec(out=str(resume), command=f"lunar-demo train --resume {resume}")
     else:
         if algo not in ("ppo", "dqn"):
             raise UserError(f"unknown algorithm '{algo}'; use ppo or dqn")
         if mode not in ("kinematic", "physics"):
             raise UserError(f"unknown mode '{mode}'; use kinematic or physics")
         out = out or Path("runs") / f"{algo}-{preset}-s{seed}"
+        # The full command, every setting spelled out, so a run folder says how to redo it.
+        command = (
+            f"lunar-demo train --algo {algo} --stages {stages} --timesteps {timesteps} --preset {preset}"
+            + (f" --network {network}" if network else "") + (f" --n-envs {n_envs}" if n_envs else "")
+            + f" --seed {seed} --out {out} --mode {mode}" + (" --small" if small else "")
+            + f" --promote-at {promote_at} --window {window} --new-map-every {new_map_every}"
+            + f" --checkpoint-every {checkpoint_every}"
+        )
         spec = TrainSpec(
             algo=algo, stages=_split(stages), timesteps=timesteps, preset=preset, network=network, n_envs=n_envs,
             seed=seed, out=str(out), mode=mode, small=small, promote_at=promote_at, window=window,

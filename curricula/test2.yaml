@@ -18,6 +18,6 @@ small:
   terrain:
     size_m: 48.0
     cell_m: 0.25
-    relief_amplitude_m: 1.0
-    relief_wavelength_m: 30.0
+    relief_amplitude_m: 0.4
+    relief_wavelength_m: 40.0
     craters: {d_min: 2.0, d_max: 12.0}

@@ -18,7 +18,7 @@ small:
   terrain:
     size_m: 48.0
     cell_m: 0.25
-    relief_amplitude_m: 0.5
-    relief_wavelength_m: 30.0
+    relief_amplitude_m: 0.4
+    relief_wavelength_m: 40.0
     craters: {d_min: 2.0, d_max: 10.0}
     rocks: {d_min: 0.25}

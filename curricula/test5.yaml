@@ -19,7 +19,7 @@ small:
   terrain:
     size_m: 48.0
     cell_m: 0.25
-    fbm_amplitude_m: 0.05
-    relief_amplitude_m: 0.8
-    relief_wavelength_m: 30.0
+    fbm_amplitude_m: 0.03
+    relief_amplitude_m: 0.4
+    relief_wavelength_m: 40.0
     craters: {d_min: 2.0, d_max: 12.0}

@@ -324,6 +324,9 @@ class TerrainGrid:
 
     @classmethod
     def build(cls, hm: HeightMap, shifts: tuple[int, ...] = _LEVEL_SHIFTS) -> "TerrainGrid":
+        """Pack ``hm`` with a pyramid of ``2**shift``-cell blocks per level, finest first."""
+        if not shifts or any(s < 1 for s in shifts) or any(b <= a for a, b in zip(shifts, shifts[1:])):
+            raise ValueError(f"pyramid shifts must be positive and strictly increasing, got {shifts}")
         h = hm.heights
         # Max over each cell's four vertices; a block's max is the max of its cells',
         # so it bounds every triangle in the block, edges included.
@@ -348,7 +351,8 @@ class TerrainGrid:
 
     def trace(self, dirs_body: np.ndarray, pose: np.ndarray, t_min: float, t_max: float, out: np.ndarray) -> None:
         """Run the kernel; raises on a non-finite pose."""
-        if not _trace_batch(self.heights, self.level_max, self.level_meta, self.grid, dirs_body, pose, t_min, t_max, out):
+        ok = _trace_batch(self.heights, self.level_max, self.level_meta, self.grid, dirs_body, pose, t_min, t_max, out)
+        if not ok:
             raise ValueError(f"sensor pose is not finite: pos={pose[3]}, R={pose[:3].tolist()}; check the rover state")
 
 

@@ -41,7 +41,8 @@ def rough_map(size_m: float = 100.0, cell: float = 0.25, seed: int = 0) -> Heigh
         cx, cy = rng.uniform(-size_m / 2, size_m / 2, 2)
         radius = rng.uniform(1.0, 8.0)
         r = np.hypot(x - cx, y - cy) / radius
-        bowl = np.where(r < 1, -0.2 * radius * (1 - r**2) + 0.04 * radius, 0.04 * radius * np.exp(-(((r - 1) / 0.3) ** 2)))
+        rim = 0.04 * radius * np.exp(-(((r - 1) / 0.3) ** 2))
+        bowl = np.where(r < 1, -0.2 * radius * (1 - r**2) + 0.04 * radius, rim)
         z += np.where(r < 2.5, bowl, 0.0)
     for _ in range(int(size_m**2 / 200)):  # rock-like bumps, 0.15-0.8 m wide
         cx, cy = rng.uniform(-size_m / 2, size_m / 2, 2)
@@ -312,10 +313,12 @@ def test_config_errors_name_the_setting():
 
 
 # --------------------------------------------------------------- fast vs Bullet
+@pytest.mark.slow
 def test_fast_matches_bullet_on_rough_terrain(bullet):
     check_against_reference(rough_map(100.0, 0.25, seed=1), bullet, n_poses=200, seed=2)
 
 
+@pytest.mark.slow
 def test_fast_matches_bullet_on_procedural_scene2(bullet):
     try:
         from lunar_env.config import TerrainConfig
