@@ -61,6 +61,7 @@ class TrainSpec:
     window: int = 50  # episodes in the promotion window
     new_map_every: int = 10  # fresh procedural map every N resets (generalisation)
     checkpoint_every: int = 20_000  # [steps]
+    snapshot_every: int = 0  # [steps] also write the live policy to <out>/live/ (0 = never; the viewer uses it)
     max_buffer_gb: float = 4.0  # refuse DQN replay buffers larger than this
     overrides: dict[str, Any] = field(default_factory=dict)  # env settings for every stage
     command: str = ""
@@ -136,6 +137,7 @@ class CurriculumCallback(BaseCallback):
         self.t_start = time.perf_counter()
         self.steps_at_start = 0
         self.last_ckpt = state.timesteps
+        self.last_snapshot = state.timesteps
         self.recent: list[dict[str, Any]] = []
         csv_path = out / "episodes.csv"
         new = not csv_path.exists()
@@ -167,6 +169,9 @@ class CurriculumCallback(BaseCallback):
             self._promote()
         if self.state.timesteps - self.last_ckpt >= self.spec.checkpoint_every:
             self.save_checkpoint()
+        if self.spec.snapshot_every and self.state.timesteps - self.last_snapshot >= self.spec.snapshot_every:
+            self.last_snapshot = self.state.timesteps
+            self.save_policy_snapshot(self.out / "live", stage)
         now = time.perf_counter()
         if self.progress_fn and now - self.t_last_report > 0.5:
             self.t_last_report = now

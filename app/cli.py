@@ -233,8 +233,13 @@ def train(
         TimeElapsedColumn(), TimeRemainingColumn(), console=console, transient=False,
     ) as bar:
         task = bar.add_task("train", total=spec.timesteps, stage="…", succ="—", fps="—", eps=0)
+        last_line = [0.0]
 
         def on_progress(d: dict[str, Any]) -> None:
+            if not console.is_terminal and time.monotonic() - last_line[0] > 30:  # logs, nohup
+                last_line[0] = time.monotonic()
+                _log(f"train: {d['timesteps']}/{d['total']} steps, {d['stage']}, success "
+                     f"{100 * d['success_rate']:.0f}% over the window, {d['fps']:.0f} steps/s, {d['episodes']} episodes")
             bar.update(task, completed=d["timesteps"], total=d["total"], stage=d["stage"],
                        succ=f"{100 * d['success_rate']:.0f}%", fps=f"{d['fps']:.0f}", eps=d["episodes"])
             if "event" in d:

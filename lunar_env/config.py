@@ -170,6 +170,10 @@ class EnvConfig:
     depth: DepthConfig = field(default_factory=DepthConfig)
     goal_distance_m: float = 20.0  # [m] start-goal distance (paper §5.1)
     start_radius_m: float = 5.0  # [m] start within this radius of the map origin
+    # The paper does not give the start heading. Scene 1 allows T = 100 steps (20 s at
+    # 1 m/s) for a 20 m goal, so a rover facing away could never arrive: start facing
+    # the goal, give or take this much (180 = any heading).
+    start_yaw_jitter_deg: float = 30.0  # [deg] start heading = bearing to the goal ± this
     map_margin_m: float = 2.0  # [m] start and goal keep this far from the map edge
     max_steps: int = 100  # [-] T, control steps before truncation (Table 2)
     control_dt: float = 0.2  # [s] each action is held this long (5 Hz, paper §3.2)

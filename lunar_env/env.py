@@ -58,8 +58,9 @@ class LunarRoverEnv(gym.Env):
     ``info["reward_terms"]``, unweighted.
 
     ## Starting State
-    Start uniform in the disc of radius ``start_radius_m`` about the origin, heading
-    uniform, goal at ``goal_distance_m`` in a uniform direction; both on ground gentler
+    Start uniform in the disc of radius ``start_radius_m`` about the origin, goal at
+    ``goal_distance_m`` in a uniform direction, heading towards the goal ±
+    ``start_yaw_jitter_deg`` (uniform); both on ground gentler
     than ``max_spawn_slope_deg`` and ``map_margin_m`` inside the map. ``reset(options=
     {"start": (x, y, yaw), "goal": (x, y)})`` fixes them; ``{"map_seed": s}`` draws a
     new map.
@@ -284,7 +285,9 @@ class LunarRoverEnv(gym.Env):
                 gx = sx + cfg.goal_distance_m * math.cos(b)
                 gy = sy + cfg.goal_distance_m * math.sin(b)
                 if self._spawn_ok(gx, gy):
-                    yaw = rng.uniform(-math.pi, math.pi)
+                    jitter = math.radians(cfg.start_yaw_jitter_deg)
+                    yaw = b + rng.uniform(-jitter, jitter)
+                    yaw = (yaw + math.pi) % (2 * math.pi) - math.pi
                     return np.array([sx, sy, yaw]), np.array([gx, gy])
         raise TerrainError(
             f"could not place a start within {cfg.start_radius_m:g} m of the centre and a goal "

@@ -316,3 +316,12 @@ def test_map_seed_selects_and_new_map_every():
     b = LunarRoverEnv("scene2", small=True)
     b.reset(seed=0, options={"map_seed": 5})
     np.testing.assert_array_equal(b.hm.heights, a.heights)
+
+
+def test_start_heading_faces_goal_within_jitter():
+    env = LunarRoverEnv("scene2", small=True)
+    for s in range(20):
+        env.reset(seed=s)
+        bearing = math.atan2(env.goal[1] - env.start[1], env.goal[0] - env.start[0])
+        err = (env.start[2] - bearing + math.pi) % (2 * math.pi) - math.pi
+        assert abs(err) <= math.radians(30.0) + 1e-9
