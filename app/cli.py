@@ -157,6 +157,7 @@ def bench(
     steps: int = typer.Option(1000, min=10, help="Timed control steps per case."),
     subproc: bool = typer.Option(True, help="Also measure SubprocVecEnv on all cores."),
     small: bool = typer.Option(False, help="Use the stages' small variants."),
+    depth: bool = typer.Option(True, help="--no-depth: time with the depth camera off (light agents)."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
 ) -> None:
     """Control steps per second per mode and stage, cost of each part, memory, reset times."""
@@ -171,7 +172,7 @@ def bench(
     bad = [m for m in md if m not in ("physics", "kinematic")]
     if bad:
         raise UserError(f"unknown mode(s) {', '.join(bad)}; use physics and/or kinematic")
-    report = run_bench(st, md, steps=steps, subproc=subproc, small=small, log=_log)
+    report = run_bench(st, md, steps=steps, subproc=subproc, small=small, log=_log, depth=depth)
     _emit(report, as_json, format_table(report))
 
 

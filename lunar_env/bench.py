@@ -38,14 +38,14 @@ def _pin_one_core() -> None:
         pass
 
 
-def bench_case(mode: str, stage: str, steps: int, seed: int = 0, small: bool = False) -> dict[str, Any]:
+def bench_case(mode: str, stage: str, steps: int, seed: int = 0, small: bool = False, depth: bool = True) -> dict[str, Any]:
     """Time ``steps`` random-action control steps of one env (auto-reset, same map)."""
     _pin_one_core()
     rss0 = _rss_mb()
     from lunar_env.env import LunarRoverEnv
 
     rss_import = _rss_mb()
-    env = LunarRoverEnv(stage, mode=mode, small=small)
+    env = LunarRoverEnv(stage, mode=mode, small=small, overrides=None if depth else {"depth": {"enabled": False}})
     t0 = time.perf_counter()
     env.reset(seed=seed)
     first_reset = time.perf_counter() - t0
@@ -81,6 +81,7 @@ def bench_case(mode: str, stage: str, steps: int, seed: int = 0, small: bool = F
     return {
         "mode": mode,
         "stage": env.cfg.name,
+        "depth_camera": depth,
         "steps": int(n),
         "steps_per_s": n / wall,
         "ms_per_step": ms,
@@ -138,6 +139,7 @@ def run_bench(
     subproc: bool = True,
     small: bool = False,
     log=None,
+    depth: bool = True,
 ) -> dict[str, Any]:
     """The whole benchmark: each case in a fresh process, then the SubprocVecEnv rates."""
     results = []
@@ -147,7 +149,7 @@ def run_bench(
             if log:
                 log(f"bench: {mode} {stage} ({steps} steps)…")
             with ctx.Pool(1) as pool:
-                results.append(pool.apply(_case_in_child, ((mode, stage, steps, 0, small),)))
+                results.append(pool.apply(_case_in_child, ((mode, stage, steps, 0, small, depth),)))
     vec = []
     if subproc:
         ncpu = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
@@ -172,7 +174,8 @@ def format_table(report: dict[str, Any]) -> str:
             f"{m['depth']:>7.3f} {m['reward']:>7.3f} {m['other']:>7.3f} {r['rss_mb']:>7.0f} {r['env_mb']:>7.0f} "
             f"{r['same_map_reset_s']:>8.3f} {r['new_map_reset_s']:>9.2f}"
         )
-    lines.append("(ms per control step; one process pinned to one core)")
+    cam = "on" if all(r.get("depth_camera", True) for r in report["results"]) else "off"
+    lines.append(f"(ms per control step; one process pinned to one core; depth camera {cam})")
     for v in report.get("subproc", []):
         lines.append(f"SubprocVecEnv {v['mode']} {v['stage']}: {v['steps_per_s']:.0f} steps/s with {v['n_envs']} workers")
     return "\n".join(lines)

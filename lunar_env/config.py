@@ -145,6 +145,7 @@ class LidarConfig:
 class DepthConfig:
     """Kinect-v1-like depth camera (paper §3.2)."""
 
+    enabled: bool = True  # False: the depth stack stays at max range (light agents skip the camera's cost)
     width: int = 80  # [px]
     height: int = 80  # [px]
     hfov_deg: float = 57.0  # [deg] horizontal field of view

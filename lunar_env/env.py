@@ -379,7 +379,8 @@ class LunarRoverEnv(gym.Env):
         if prof is not None:
             t1 = time.perf_counter()
             prof["lidar"] += t1 - t0
-        self._depth_m = self._depth.frame(st.position, st.rotation)
+        if self.cfg.depth.enabled:
+            self._depth_m = self._depth.frame(st.position, st.rotation)
         if prof is not None:
             prof["depth"] += time.perf_counter() - t1
         scan = np.minimum(self._ranges / lc.range_max_m, 1.0).astype(np.float32)

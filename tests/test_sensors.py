@@ -319,17 +319,13 @@ def test_fast_matches_bullet_on_rough_terrain(bullet):
 
 
 @pytest.mark.slow
-def test_fast_matches_bullet_on_procedural_scene2(bullet):
-    try:
-        from lunar_env.config import TerrainConfig
-        from lunar_env.procedural import generate
-    except ImportError as e:
-        pytest.skip(f"lunar_env.procedural is not available yet: {e}")
-    try:
-        hm = generate(TerrainConfig(size_m=200.0, cell_m=0.25), 7)
-    except Exception as e:  # the generator is written in parallel; its bugs are not ours
-        pytest.skip(f"lunar_env.procedural.generate failed: {e!r}")
-    check_against_reference(hm, bullet, n_poses=100, seed=3)  # 100: keeps the file under 30 s
+def test_fast_matches_bullet_on_scene2(bullet):
+    # The acceptance check: 200 random poses on the real scene2 recipe.
+    from curricula import load_stage
+    from lunar_env.scene import build_heightmap
+
+    hm = build_heightmap(load_stage("scene2").terrain, 7)
+    check_against_reference(hm, bullet, n_poses=200, seed=3)
 
 
 def test_out_arrays_are_checked():

@@ -1,0 +1,35 @@
+"""``lunar-demo bench --json``: the SPEC's fields, every part timed, for each mode."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.slow
+def test_bench_json_contract():
+    p = subprocess.run(
+        [sys.executable, "-m", "app.cli", "bench", "--stages", "scene1", "--small", "--steps", "30", "--json"],
+        capture_output=True, text=True, cwd=ROOT, timeout=600,
+    )
+    assert p.returncode == 0, p.stderr
+    rep = json.loads(p.stdout)
+    modes = {r["mode"] for r in rep["results"]}
+    assert modes == {"physics", "kinematic"}
+    for r in rep["results"]:
+        assert r["steps_per_s"] > 0 and r["rss_mb"] > 0
+        assert set(r["ms_per_step"]) == {"physics", "lidar", "depth", "reward", "other"}
+        assert r["ms_per_step"]["depth"] > 0  # the camera was really traced
+    assert {v["mode"] for v in rep["subproc"]} == {"physics", "kinematic"}
+
+
+def test_bench_rejects_unknown_stage():
+    p = subprocess.run([sys.executable, "-m", "app.cli", "bench", "--stages", "moon9"],
+                       capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert p.returncode == 2 and "moon9" in p.stderr and "scene1" in p.stderr
