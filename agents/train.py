@@ -366,7 +366,27 @@ def train(spec: TrainSpec, resume: bool = False, progress: Optional[Callable[[di
             raise KeyboardInterrupt(summary)
         return summary
     finally:
-        try:
-            vec.close()
-        except Exception:  # noqa: BLE001 - workers may already be gone after Ctrl-C
-            pass
+        close_vec_env(vec, force=interrupted if "interrupted" in locals() else True)
+
+
+def close_vec_env(vec, force: bool = False) -> None:
+    """Close a (monitored) vec env; ``force`` terminates workers instead of asking them.
+
+    After Ctrl-C the main process may have been interrupted half-way through reading a
+    worker's reply, so the pipes can no longer be trusted: asking the workers to close
+    would block forever. Terminating them is safe: they hold no state worth saving.
+    """
+    inner = getattr(vec, "venv", vec)
+    procs = getattr(inner, "processes", None)
+    if force and procs:
+        for proc in procs:
+            proc.terminate()
+        for proc in procs:
+            proc.join(timeout=5)
+        inner.closed = True
+        return
+    try:
+        vec.close()
+    except (EOFError, BrokenPipeError, ConnectionResetError, OSError):
+        for proc in procs or []:
+            proc.terminate()

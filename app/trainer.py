@@ -1,0 +1,329 @@
+"""Training beside the lab server: ``agents.train.train`` in a child process.
+
+Why a process and not a thread: PPO's gradient updates hold the GIL (and PyTorch's
+threads hold the cores) for seconds at a time; in the server's process that froze the
+3D view at 3-5 fps. In a child process the playback loop keeps its 20 Hz, and a crash
+or a hang in training can never take the server down: the child catches every
+exception and sends it back as a message; a child that dies without one is reported
+with its exit code.
+
+The child writes into a run folder that the server owns (``<runs_dir>/train-<n>-<algo>``)
+with ``snapshot_every`` set, so ``<run>/live/`` always holds the latest policy for the
+playback to hot-load. Progress comes back through a queue; Stop sets an event the
+trainer's callback checks every env step (the run saves and exits at the next step,
+after the current gradient update), and the child is terminated if it has not exited
+``stop_grace_s`` later.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import multiprocessing as mp
+import os
+import threading
+import time
+import traceback
+from pathlib import Path
+from typing import Any, Callable, Optional
+
+log = logging.getLogger("lunar_demo.serve")
+
+#: Budget limits the browser may ask for (a typo of 10⁹ steps should not pin a laptop for weeks).
+MAX_TIMESTEPS = 5_000_000
+MIN_TIMESTEPS = 64
+
+
+def _put(queue, msg: dict[str, Any]) -> None:
+    try:
+        queue.put_nowait(msg)
+    except Exception:  # noqa: BLE001 - a full queue drops a progress report, nothing more
+        pass
+
+
+def train_worker(spec_fields: dict[str, Any], queue, stop_event) -> None:
+    """Child-process entry point: run one training, report progress, errors and the summary."""
+    try:
+        # Lower priority than the server: on a 2-core laptop the lab stays responsive and
+        # training loses only the share the playback loop needs (~5 %).
+        os.nice(5)
+    except (AttributeError, OSError):
+        pass
+    try:
+        from agents.train import TrainSpec, train
+
+        spec = TrainSpec(**spec_fields)
+        last = [0.0]
+
+        def progress(d: dict[str, Any]) -> None:
+            now = time.monotonic()
+            if "event" in d or now - last[0] >= 0.5:
+                last[0] = now
+                _put(queue, {"type": "progress", **{k: _plain(v) for k, v in d.items()}})
+
+        summary = train(spec, progress=progress, stop=stop_event)
+        queue.put({"type": "done", "summary": {k: _plain(v) for k, v in summary.items()}})
+    except BaseException as exc:  # noqa: BLE001 - everything goes back to the server as a message
+        queue.put({
+            "type": "error",
+            "message": f"{type(exc).__name__}: {exc}",
+            "traceback": traceback.format_exc(),
+        })
+
+
+def _plain(v: Any) -> Any:
+    """numpy scalars → Python (the queue pickles, the browser shows)."""
+    if hasattr(v, "item") and callable(v.item) and getattr(v, "shape", None) == ():
+        return v.item()
+    return v
+
+
+@dataclasses.dataclass
+class TrainingStatus:
+    """What the browser shows about the current (or last) training run."""
+
+    state: str = "idle"  # idle | starting | running | stopping | done | stopped | error
+    run: str = ""  # run folder name under runs_dir
+    algo: str = ""
+    preset: str = ""
+    stages: tuple[str, ...] = ()
+    timesteps: int = 0
+    total: int = 0
+    episodes: int = 0
+    fps: float = 0.0
+    loss: Optional[float] = None
+    success_rate: float = 0.0
+    stage: str = ""
+    message: str = ""  # last event or error, one line
+    error: str = ""  # the error string of a crash ("" when none)
+    started_at: float = 0.0
+    #: (timesteps, success rate, loss) reports for the progress plot.
+    history: list[tuple[int, float, Optional[float]]] = dataclasses.field(default_factory=list)
+
+    @property
+    def active(self) -> bool:
+        return self.state in ("starting", "running", "stopping")
+
+
+class TrainingManager:
+    """Starts, watches and stops one training run at a time in a child process.
+
+    Args:
+        runs_dir: the server's runs folder; each run gets ``<runs_dir>/train-<n>-<algo>``.
+        on_change: called (from the manager's watcher thread) after every status change.
+        worker: the child's entry point (tests swap in one that misbehaves).
+        start_method: multiprocessing start method; "spawn" works on every OS and gives
+            the child a clean interpreter (no copies of the server's threads).
+        stop_grace_s: how long Stop waits for a clean exit before terminating the child.
+    """
+
+    def __init__(
+        self,
+        runs_dir: Path,
+        on_change: Optional[Callable[[TrainingStatus], None]] = None,
+        worker: Callable[..., None] = train_worker,
+        start_method: str = "spawn",
+        stop_grace_s: float = 30.0,
+    ) -> None:
+        self.runs_dir = Path(runs_dir)
+        self.on_change = on_change
+        self.worker = worker
+        self.ctx = mp.get_context(start_method)
+        self.stop_grace_s = stop_grace_s
+        self.status = TrainingStatus()
+        self._lock = threading.Lock()
+        self._proc = None
+        self._queue = None
+        self._stop_event = None
+        self._watcher: Optional[threading.Thread] = None
+        self._count = 0
+        self.finished_runs: list[str] = []  # run names whose final agent.json exists
+
+    # ----------------------------------------------------------------- control
+    def start(
+        self,
+        algo: str,
+        preset: str,
+        timesteps: int,
+        stages: list[str],
+        mode: str = "kinematic",
+        small: bool = False,
+        overrides: Optional[dict[str, Any]] = None,
+        seed: int = 0,
+        n_envs: Optional[int] = None,
+        network: Optional[str] = None,
+    ) -> str:
+        """Start a run; returns its folder name. Raises ValueError if one is running or input is bad."""
+        if algo not in ("ppo", "dqn"):
+            raise ValueError(f"unknown algorithm {algo!r}; use ppo or dqn")
+        if preset not in ("fast", "paper"):
+            # The child validates presets too; this only keeps the browser's choices honest.
+            raise ValueError(f"unknown preset {preset!r}; use fast or paper")
+        timesteps = int(timesteps)
+        if not MIN_TIMESTEPS <= timesteps <= MAX_TIMESTEPS:
+            raise ValueError(f"timesteps must be between {MIN_TIMESTEPS} and {MAX_TIMESTEPS:,}, got {timesteps:,}")
+        return self._launch(dict(
+            algo=algo, preset=preset, timesteps=timesteps, stages=list(stages), mode=mode, small=small,
+            overrides=dict(overrides or {}), seed=int(seed), n_envs=n_envs, network=network,
+        ))
+
+    def _launch(self, fields: dict[str, Any]) -> str:
+        with self._lock:
+            if self.status.active:
+                raise ValueError(f"training run {self.status.run} is still {self.status.state}; stop it first")
+            self._count += 1
+            run = f"train-{self._count}-{fields['algo']}"
+            while (self.runs_dir / run).exists():
+                self._count += 1
+                run = f"train-{self._count}-{fields['algo']}"
+            out = self.runs_dir / run
+            total = fields["timesteps"]
+            # Live snapshots often enough that the rover visibly improves, rarely enough
+            # that writing them (a few MB) costs nothing.
+            snapshot_every = max(128, min(4096, total // 20))
+            stages = ",".join(fields["stages"])
+            command = (
+                f"lunar-demo train --algo {fields['algo']} --stages {stages} --timesteps {total} "
+                f"--preset {fields['preset']} --seed {fields['seed']} --out {out} --mode {fields['mode']}"
+                + (" --small" if fields["small"] else "")
+                + (f" --n-envs {fields['n_envs']}" if fields.get("n_envs") else "")
+                + (f" --network {fields['network']}" if fields.get("network") else "")
+                + (f"  # started from lunar-demo serve, env overrides {fields['overrides']}" if fields["overrides"] else
+                   "  # started from lunar-demo serve")
+            )
+            spec = dict(fields, out=str(out), snapshot_every=snapshot_every, command=command,
+                        checkpoint_every=max(1000, total // 5))
+            self._queue = self.ctx.Queue(maxsize=1000)
+            self._stop_event = self.ctx.Event()
+            self._proc = self.ctx.Process(target=self.worker, args=(spec, self._queue, self._stop_event),
+                                          name=f"lunar-demo-{run}", daemon=True)
+            self.status = TrainingStatus(
+                state="starting", run=run, algo=fields["algo"], preset=fields["preset"],
+                stages=tuple(fields["stages"]), total=total, started_at=time.time(),
+                message=f"starting {fields['algo']} ({fields['preset']}) for {total:,} steps on {stages}…",
+            )
+            self.runs_dir.mkdir(parents=True, exist_ok=True)
+            self._proc.start()
+            log.info("training %s started (pid %s): %s", run, self._proc.pid, command)
+            self._watcher = threading.Thread(target=self._watch, name=f"watch-{run}", daemon=True)
+            self._watcher.start()
+        self._changed()
+        return run
+
+    def stop(self) -> str:
+        """Ask the run to stop (it saves and exits after the current update); returns a message."""
+        with self._lock:
+            if not self.status.active or self._stop_event is None:
+                return "no training is running"
+            self._stop_event.set()
+            self.status.state = "stopping"
+            self.status.message = "stopping: the run saves and exits after the current update…"
+            self._stop_asked = time.monotonic()
+        self._changed()
+        return self.status.message
+
+    def shutdown(self, timeout: float = 10.0) -> None:
+        """Stop any run and wait for the child (server exit)."""
+        if self.status.active:
+            self.stop()
+        proc = self._proc
+        if proc is not None:
+            proc.join(timeout)
+            if proc.is_alive():
+                proc.terminate()
+                proc.join(2.0)
+
+    def run_folder(self, run: Optional[str] = None) -> Path:
+        return self.runs_dir / (run or self.status.run)
+
+    # ---------------------------------------------------------------- watching
+    def _changed(self) -> None:
+        if self.on_change is not None:
+            try:
+                self.on_change(self.status)
+            except Exception:  # noqa: BLE001 - a display problem must not kill the watcher
+                log.exception("training status listener failed")
+
+    def _watch(self) -> None:
+        import queue as queue_mod
+
+        proc, q = self._proc, self._queue
+        assert proc is not None and q is not None
+        final = False
+        while True:
+            try:
+                msg = q.get(timeout=0.2)
+            except queue_mod.Empty:
+                msg = None
+            except (EOFError, OSError):
+                msg = None
+            if msg is not None:
+                final = self._handle(msg) or final
+                continue
+            if not proc.is_alive():
+                # Drain what is left, then decide how it ended.
+                try:
+                    while True:
+                        final = self._handle(q.get_nowait()) or final
+                except Exception:  # noqa: BLE001 - queue.Empty, or a broken pipe from a killed child
+                    pass
+                if not final:
+                    with self._lock:
+                        code = proc.exitcode
+                        if self.status.state == "stopping":
+                            self.status.state = "stopped"
+                            self.status.message = f"stopped (training process ended with exit code {code})"
+                        else:
+                            self.status.state = "error"
+                            self.status.error = f"training process died without a report (exit code {code})"
+                            self.status.message = self.status.error
+                            log.error("training %s: %s", self.status.run, self.status.error)
+                    self._changed()
+                return
+            if self.status.state == "stopping" and time.monotonic() - getattr(self, "_stop_asked", 0.0) > self.stop_grace_s:
+                log.warning("training %s did not stop within %.0f s; terminating it", self.status.run, self.stop_grace_s)
+                proc.terminate()
+                self._stop_asked = float("inf")
+
+    def _handle(self, msg: dict[str, Any]) -> bool:
+        """Apply one message from the child; returns True for a final one (done / error)."""
+        kind = msg.get("type")
+        with self._lock:
+            st = self.status
+            if kind == "progress":
+                if st.state == "starting":
+                    st.state = "running"
+                st.timesteps = int(msg.get("timesteps", st.timesteps))
+                st.total = int(msg.get("total", st.total))
+                st.episodes = int(msg.get("episodes", st.episodes))
+                st.fps = float(msg.get("fps", st.fps) or 0.0)
+                loss = msg.get("loss")
+                st.loss = float(loss) if loss is not None else st.loss
+                st.success_rate = float(msg.get("success_rate", st.success_rate) or 0.0)
+                st.stage = str(msg.get("stage", st.stage))
+                st.history.append((st.timesteps, st.success_rate, st.loss))
+                st.history = st.history[-2000:]
+                if "event" in msg:
+                    st.message = str(msg["event"])
+                elif st.state == "running":
+                    st.message = f"training on {st.stage}"
+                final = False
+            elif kind == "done":
+                s = msg.get("summary", {})
+                st.timesteps = int(s.get("timesteps", st.timesteps))
+                st.state = "stopped" if s.get("stopped") else "done"
+                st.message = (f"{'stopped' if s.get('stopped') else 'finished'} after {st.timesteps:,} steps "
+                              f"in {s.get('wall_s', 0):.0f} s; agent saved as '{st.run}'")
+                self.finished_runs.append(st.run)
+                log.info("training %s: %s", st.run, st.message)
+                final = True
+            elif kind == "error":
+                st.state = "error"
+                st.error = str(msg.get("message", "unknown error"))
+                st.message = f"training crashed: {st.error}"
+                log.error("training %s crashed: %s\n%s", st.run, st.error, msg.get("traceback", ""))
+                final = True
+            else:
+                return False
+        self._changed()
+        return final
