@@ -77,6 +77,11 @@ def _json_default(o: Any) -> Any:
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
+def _check_mode(mode: str) -> None:
+    if mode not in ("kinematic", "physics"):
+        raise UserError(f"unknown mode '{mode}'; use kinematic or physics")
+
+
 def _log(msg: str) -> None:
     sys.stderr.write(msg.rstrip() + "\n")
     sys.stderr.flush()
@@ -208,8 +213,7 @@ def train(
     else:
         if algo not in ("ppo", "dqn"):
             raise UserError(f"unknown algorithm '{algo}'; use ppo or dqn")
-        if mode not in ("kinematic", "physics"):
-            raise UserError(f"unknown mode '{mode}'; use kinematic or physics")
+        _check_mode(mode)
         out = out or Path("runs") / f"{algo}-{preset}-s{seed}"
         # The full command, every setting spelled out, so a run folder says how to redo it.
         command = (
@@ -273,8 +277,7 @@ def eval_cmd(
     """Table 3's figures for one agent: success, path length, slip (measured and model), attitude."""
     from agents.evaluate import evaluate, format_eval
 
-    if mode not in ("kinematic", "physics"):
-        raise UserError(f"unknown mode '{mode}'; use kinematic or physics")
+    _check_mode(mode)
 
     def prog(k: int, n: int, rec: dict) -> None:
         if k == n or k % max(1, n // 20) == 0:
@@ -321,8 +324,7 @@ def compare(
     """Table 5: agents side by side on the test scenes, the paper's numbers beside ours."""
     from agents.evaluate import compare as run_compare, format_compare
 
-    if mode not in ("kinematic", "physics"):
-        raise UserError(f"unknown mode '{mode}'; use kinematic or physics")
+    _check_mode(mode)
     from curricula import stage_names
 
     sts = _parse_stages(stage)

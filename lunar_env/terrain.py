@@ -138,6 +138,14 @@ class HeightMap:
         j0 = np.minimum(np.floor(fy).astype(np.int64), self.ny - 2)
         return i0, j0, fx - i0, fy - j0
 
+    def _corners(self, x: Any, y: Any):
+        """Corner heights of the cells under (x, y), the position inside them, and which triangle."""
+        i0, j0, tx, ty = self._cell_coords(x, y)
+        h = self.heights
+        h00 = h[j0, i0].astype(np.float64)
+        corners = (h00, h[j0, i0 + 1], h[j0 + 1, i0], h[j0 + 1, i0 + 1])
+        return corners, tx, ty, tx + ty <= 1.0
+
     def height_at(self, x: Any, y: Any) -> np.ndarray | float:
         """Height [m] at world (x, y); points outside are clamped to the edge.
 
@@ -145,13 +153,7 @@ class HeightMap:
         the triangulation Bullet's heightfield uses, so the sensors, the kinematic mode
         and PyBullet's contact all see the very same surface.
         """
-        i0, j0, tx, ty = self._cell_coords(x, y)
-        h = self.heights
-        h00 = h[j0, i0].astype(np.float64)
-        h10 = h[j0, i0 + 1]
-        h01 = h[j0 + 1, i0]
-        h11 = h[j0 + 1, i0 + 1]
-        lower = tx + ty <= 1.0
+        (h00, h10, h01, h11), tx, ty, lower = self._corners(x, y)
         z = np.where(
             lower,
             h00 + (h10 - h00) * tx + (h01 - h00) * ty,
@@ -161,13 +163,7 @@ class HeightMap:
 
     def gradient_at(self, x: Any, y: Any) -> tuple[np.ndarray, np.ndarray]:
         """(dz/dx, dz/dy) of the triangulated surface at world (x, y)."""
-        i0, j0, tx, ty = self._cell_coords(x, y)
-        h = self.heights
-        h00 = h[j0, i0].astype(np.float64)
-        h10 = h[j0, i0 + 1]
-        h01 = h[j0 + 1, i0]
-        h11 = h[j0 + 1, i0 + 1]
-        lower = tx + ty <= 1.0
+        (h00, h10, h01, h11), _, _, lower = self._corners(x, y)
         gx = np.where(lower, h10 - h00, h11 - h01) / self.cell
         gy = np.where(lower, h01 - h00, h11 - h10) / self.cell
         return gx, gy
