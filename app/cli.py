@@ -77,6 +77,27 @@ def _json_default(o: Any) -> Any:
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
+def parse_settings(items: list[str]) -> dict[str, Any]:
+    """``["reward.alpha_s=0", "depth.enabled=false"]`` → nested overrides (YAML values)."""
+    import yaml
+
+    out: dict[str, Any] = {}
+    for item in items:
+        key, eq, value = item.partition("=")
+        if not eq or not key.strip():
+            raise UserError(f"--set {item!r} must look like section.key=value, e.g. reward.alpha_s=0.5")
+        node = out
+        parts = key.strip().split(".")
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+        node[parts[-1]] = yaml.safe_load(value)
+    if out:  # unknown keys fail now, with the valid ones listed
+        from lunar_env.config import EnvConfig, merge_overrides
+
+        merge_overrides(EnvConfig(), out)
+    return out
+
+
 def _check_mode(mode: str) -> None:
     if mode not in ("kinematic", "physics"):
         raise UserError(f"unknown mode '{mode}'; use kinematic or physics")
@@ -203,6 +224,7 @@ def train(
     window: int = typer.Option(50, min=1, help="Episodes in the promotion window."),
     new_map_every: int = typer.Option(10, min=0, help="Fresh procedural map every N resets (0 = one map per env)."),
     checkpoint_every: int = typer.Option(20_000, min=1, help="Checkpoint interval [steps]."),
+    set_: list[str] = typer.Option([], "--set", help="Env setting for every stage, e.g. --set depth.enabled=false (repeatable)."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
 ) -> None:
     """Train PPO or DQN through curriculum stages; checkpoints, TensorBoard, Ctrl-C saves."""
@@ -221,12 +243,13 @@ def train(
             + (f" --network {network}" if network else "") + (f" --n-envs {n_envs}" if n_envs else "")
             + f" --seed {seed} --out {out} --mode {mode}" + (" --small" if small else "")
             + f" --promote-at {promote_at} --window {window} --new-map-every {new_map_every}"
-            + f" --checkpoint-every {checkpoint_every}"
+            + f" --checkpoint-every {checkpoint_every}" + "".join(f" --set {s}" for s in set_)
         )
         spec = TrainSpec(
             algo=algo, stages=_split(stages), timesteps=timesteps, preset=preset, network=network, n_envs=n_envs,
             seed=seed, out=str(out), mode=mode, small=small, promote_at=promote_at, window=window,
             new_map_every=new_map_every, checkpoint_every=checkpoint_every, command=command,
+            overrides=parse_settings(set_),
         )
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
     from rich.console import Console

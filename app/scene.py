@@ -1,0 +1,293 @@
+"""The lab's 3D scene in viser: nodes created once, then mutated through their handles.
+
+:class:`SceneView` draws what a :class:`app.session.Frame` holds — plain numpy arrays
+from ``LunarRoverEnv.snapshot()`` — and never reads the env itself. The terrain mesh is
+the display derivative of the same :class:`lunar_env.terrain.HeightMap` the rover drives
+on, decimated by :meth:`HeightMap.display_step` to at most ``max_vertices`` vertices (a
+1 km map at 0.5 m cells is drawn from every 5th cell; the rover still feels them all).
+
+Every per-tick update (rover pose, 180 lidar rays) is a handful of small messages; the
+trail is cut into fixed-size chunks so an update resends one chunk, not the whole path.
+Callers group an update in ``server.atomic()`` so a browser applies it in one frame.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import xml.etree.ElementTree as ET
+from typing import Any, Optional
+
+import numpy as np
+
+from lunar_env.terrain import HeightMap, colormap
+
+#: Slope colouring of the terrain: the colormap spans 0..SLOPE_MAX_DEG (legend in degrees).
+SLOPE_MAX_DEG = 30.0
+#: Trail colouring: measured slip ratio 0..SLIP_MAX (green → red).
+SLIP_MAX = 0.3
+TRAIL_CHUNK = 256  # segments per trail node
+TRAIL_LIFT_M = 0.06  # draw the trail this far above the ground (not hidden in the surface)
+LIDAR_HIT = (255, 70, 40)
+LIDAR_MISS = (90, 170, 255)
+AGENT_COLOURS = {"ppo": (40, 120, 255), "dqn": (230, 60, 220), "astar": (250, 250, 250)}
+
+
+def rover_mesh(urdf_path: str):
+    """A single trimesh of the rover's URDF visuals (boxes and cylinders), in base_link's frame."""
+    import trimesh
+    from trimesh import transformations as tf
+
+    root = ET.parse(urdf_path).getroot()
+    colours = {}
+    for m in root.findall("material"):
+        c = m.find("color")
+        if c is not None:
+            colours[m.get("name")] = [int(round(255 * float(v))) for v in c.get("rgba").split()]
+
+    def origin_matrix(el) -> np.ndarray:
+        o = el.find("origin") if el is not None else None
+        xyz = [float(v) for v in (o.get("xyz", "0 0 0") if o is not None else "0 0 0").split()]
+        rpy = [float(v) for v in (o.get("rpy", "0 0 0") if o is not None else "0 0 0").split()]
+        m = tf.euler_matrix(*rpy, axes="sxyz")
+        m[:3, 3] = xyz
+        return m
+
+    link_pose = {"base_link": np.eye(4)}
+    for j in root.findall("joint"):
+        link_pose[j.find("child").get("link")] = link_pose.get(j.find("parent").get("link"), np.eye(4)) @ origin_matrix(j)
+    parts = []
+    for link in root.findall("link"):
+        for vis in link.findall("visual"):
+            g = vis.find("geometry")
+            if g.find("box") is not None:
+                mesh = trimesh.creation.box(extents=[float(v) for v in g.find("box").get("size").split()])
+            elif g.find("cylinder") is not None:
+                c = g.find("cylinder")
+                mesh = trimesh.creation.cylinder(radius=float(c.get("radius")), height=float(c.get("length")), sections=24)
+            else:
+                continue  # meshes: this project's URDF has none
+            mesh.apply_transform(link_pose.get(link.get("name"), np.eye(4)) @ origin_matrix(vis))
+            mat = vis.find("material")
+            rgba = colours.get(mat.get("name") if mat is not None else None, [200, 200, 200, 255])
+            mesh.visual.face_colors = np.tile(np.array(rgba, np.uint8), (len(mesh.faces), 1))
+            parts.append(mesh)
+    return trimesh.util.concatenate(parts)
+
+
+def wxyz_from_matrix(r: np.ndarray) -> np.ndarray:
+    """Unit quaternion (w, x, y, z) of a rotation matrix (Shepperd's method)."""
+    m = np.asarray(r, np.float64)
+    t = np.trace(m)
+    if t > 0:
+        s = math.sqrt(t + 1.0) * 2
+        q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
+    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+        s = math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2]) * 2
+        q = [(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
+    elif m[1, 1] > m[2, 2]:
+        s = math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2]) * 2
+        q = [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s]
+    else:
+        s = math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1]) * 2
+        q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
+    q = np.array(q)
+    return q / np.linalg.norm(q)
+
+
+def polyline_segments(pts: np.ndarray) -> np.ndarray:
+    """(N, 3) points → (N-1, 2, 3) segments."""
+    pts = np.asarray(pts, np.float32)
+    return np.stack([pts[:-1], pts[1:]], axis=1)
+
+
+def slip_colours(slip: np.ndarray) -> np.ndarray:
+    """(N,) measured slip → (N, 2, 3) uint8 segment colours."""
+    rgb = colormap(np.asarray(slip, np.float64) / SLIP_MAX)[:, :3]
+    return np.repeat(rgb[:, None, :], 2, axis=1)
+
+
+class SceneView:
+    """The terrain, rover, goal, trail, lidar, A* path and comparison paths of one server.
+
+    Args:
+        server: the ``viser.ViserServer``.
+        max_vertices: display budget of the terrain mesh.
+    """
+
+    def __init__(self, server, max_vertices: int = 250_000) -> None:
+        from lunar_env.rover import urdf_path
+
+        self.server = server
+        self.max_vertices = max_vertices
+        sc = server.scene
+        self.hm: Optional[HeightMap] = None
+        self.colour = "slope"
+        self.terrain_step = 1
+        self.terrain_vertices = 0
+        self._terrain: dict[str, Any] = {}
+        sc.add_light_hemisphere("/light/sky", sky_color=(235, 235, 255), ground_color=(60, 55, 50), intensity=1.2)
+        self.rover = sc.add_frame("/rover", show_axes=False)
+        self.rover_body = sc.add_mesh_trimesh("/rover/body", rover_mesh(urdf_path()))
+        # A thin beacon above the rover: a 0.5 m rover is a speck on a 200 m map.
+        self.beacon = sc.add_line_segments("/rover/beacon", np.array([[[0, 0, 0.2], [0, 0, 2.5]]], np.float32),
+                                           (255, 210, 0), thickness=3.0, thickness_units="screen")
+        self.lidar = sc.add_line_segments("/lidar", np.zeros((180, 2, 3), np.float32), LIDAR_MISS,
+                                          thickness=1.2, thickness_units="screen")
+        self._lidar_colours = None
+        self._lidar_hits_key: Optional[bytes] = None
+        self.goal = sc.add_icosphere("/goal/sphere", radius=1.0, color=(40, 220, 90), opacity=0.45, cast_shadow=False)
+        self.goal_pole = sc.add_line_segments("/goal/pole", np.array([[[0, 0, 0], [0, 0, 4.0]]], np.float32),
+                                              (40, 220, 90), thickness=4.0, thickness_units="screen")
+        self.goal_label = sc.add_label("/goal/label", "goal", position=(0, 0, 4.3))
+        self.start = sc.add_icosphere("/start", radius=0.25, color=(255, 255, 255), opacity=0.8, cast_shadow=False)
+        self._goal_key: Optional[tuple] = None
+        self._trail: list[Any] = []
+        self._trail_drawn = 0  # segments drawn this episode
+        self._trail_episode = -1
+        self.astar = sc.add_line_segments("/astar", np.zeros((1, 2, 3), np.float32), (250, 250, 250),
+                                          thickness=3.0, thickness_units="screen", visible=False)
+        self._compare: dict[str, Any] = {}
+
+    # ------------------------------------------------------------------ terrain
+    def set_terrain(self, hm: HeightMap) -> None:
+        """Draw a new height map (replacing the old one); slope colouring unless toggled."""
+        for h in self._terrain.values():
+            h.remove()
+        self._terrain = {}
+        self.hm = hm
+        self.terrain_step = hm.display_step(self.max_vertices)
+        self._add_terrain_mesh(self.colour)
+        self._trail_episode = -1  # old trail belongs to the old map
+
+    def _add_terrain_mesh(self, colour: str) -> None:
+        mesh = self.hm.to_mesh(self.terrain_step, colour=colour, slope_max_deg=SLOPE_MAX_DEG)
+        self.terrain_vertices = len(mesh.vertices)
+        self._terrain[colour] = self.server.scene.add_mesh_trimesh(f"/terrain/{colour}", mesh, cast_shadow=False)
+
+    def set_colouring(self, colour: str) -> None:
+        """Slope or elevation colouring: each mesh is sent once, then shown or hidden."""
+        if colour not in ("slope", "elevation") or self.hm is None:
+            return
+        self.colour = colour
+        if colour not in self._terrain:
+            self._add_terrain_mesh(colour)
+        for c, h in self._terrain.items():
+            h.visible = c == colour
+
+    def terrain_info(self) -> dict[str, Any]:
+        """Display decimation: stride, vertices drawn, cells the rover drives on."""
+        hm = self.hm
+        return {"step": self.terrain_step, "vertices": self.terrain_vertices, "cells": hm.nx * hm.ny if hm else 0}
+
+    # ------------------------------------------------------------------ per tick
+    def update(self, snap: dict[str, Any], *, d_goal: float, episode: int, trail: bool) -> None:
+        """Pose the rover, rays and goal from a snapshot; ``trail`` also extends the trail."""
+        self.rover.position = snap["position"]
+        self.rover.wxyz = wxyz_from_matrix(snap["rotation"])
+        o = np.asarray(snap["lidar_origin"], np.float32)
+        ends = np.asarray(snap["lidar_endpoints"], np.float32)
+        pts = np.empty((len(ends), 2, 3), np.float32)
+        pts[:, 0] = o
+        pts[:, 1] = ends
+        self.lidar.points = pts
+        hits = np.asarray(snap["lidar_hits"], bool)
+        key = hits.tobytes()
+        if key != self._lidar_hits_key:  # colours only change when the hit pattern does
+            self._lidar_hits_key = key
+            c = np.where(hits[:, None], np.array(LIDAR_HIT, np.uint8), np.array(LIDAR_MISS, np.uint8))
+            self.lidar.colors = np.repeat(c[:, None, :], 2, axis=1)
+        g = snap["goal"]
+        gk = (round(float(g[0]), 3), round(float(g[1]), 3), round(float(d_goal), 3))
+        if gk != self._goal_key:
+            self._goal_key = gk
+            self.goal.position = g
+            self.goal.scale = max(float(d_goal), 0.2)
+            self.goal_pole.position = g
+            self.goal_label.position = (float(g[0]), float(g[1]), float(g[2]) + 4.3)
+            s = snap["start"]
+            z = float(self.hm.height_at(s[0], s[1])) if self.hm is not None else 0.0
+            self.start.position = (float(s[0]), float(s[1]), z + 0.1)
+        if trail:
+            self.update_trail(snap["path"], snap["slip_path"], episode)
+
+    def update_trail(self, path: np.ndarray, slip: np.ndarray, episode: int) -> None:
+        """Extend the trail coloured by measured slip; resends only the chunks that changed."""
+        n = len(path) - 1  # segments
+        if episode != self._trail_episode or n < self._trail_drawn:
+            for h in self._trail:
+                h.visible = False
+            self._trail_drawn = 0
+            self._trail_episode = episode
+        if n <= self._trail_drawn or n < 1:
+            return
+        pts = np.asarray(path, np.float32).copy()
+        pts[:, 2] += TRAIL_LIFT_M
+        first = self._trail_drawn // TRAIL_CHUNK
+        last = (n - 1) // TRAIL_CHUNK
+        for k in range(first, last + 1):
+            a, b = k * TRAIL_CHUNK, min((k + 1) * TRAIL_CHUNK, n)
+            seg = polyline_segments(pts[a : b + 1])
+            col = slip_colours(np.asarray(slip[a:b]) if len(slip) >= b else np.zeros(b - a))
+            if k < len(self._trail):
+                h = self._trail[k]
+                h.points = seg
+                h.colors = col
+                h.visible = True
+            else:
+                self._trail.append(self.server.scene.add_line_segments(
+                    f"/trail/{k}", seg, col, thickness=4.0, thickness_units="screen"))
+        self._trail_drawn = n
+
+    # ------------------------------------------------------------------ paths
+    def set_astar(self, pts: Optional[np.ndarray]) -> None:
+        if pts is None or len(pts) < 2:
+            self.astar.visible = False
+            return
+        self.astar.points = polyline_segments(pts)
+        self.astar.visible = True
+
+    def set_compare(self, result: Optional[dict[str, Any]]) -> None:
+        """The three agents' paths of a comparison (hidden when ``result`` is None)."""
+        paths = (result or {}).get("paths", {})
+        for key, colour in AGENT_COLOURS.items():
+            p = paths.get(key)
+            h = self._compare.get(key)
+            if p is None or len(p) < 2:
+                if h is not None:
+                    h.visible = False
+                continue
+            pts = np.asarray(p, np.float32).copy()
+            pts[:, 2] += 2 * TRAIL_LIFT_M
+            seg = polyline_segments(pts)
+            if h is None:
+                self._compare[key] = self.server.scene.add_line_segments(
+                    f"/compare/{key}", seg, colour, thickness=3.5, thickness_units="screen")
+            else:
+                h.points = seg
+                h.visible = True
+
+
+def depth_image(depth_m: np.ndarray, range_max: float = 10.0, scale: int = 2) -> np.ndarray:
+    """An RGB picture of a depth frame: near = warm and bright, far / no return = dark blue."""
+    d = np.clip(np.asarray(depth_m, np.float64) / range_max, 0.0, 1.0)
+    stops = np.array([(0.0, 255, 240, 120), (0.25, 250, 150, 40), (0.5, 200, 60, 70), (0.8, 70, 40, 120),
+                      (1.0, 15, 20, 50)], np.float64)
+    rgb = np.stack([np.interp(d, stops[:, 0], stops[:, k]) for k in (1, 2, 3)], axis=-1).astype(np.uint8)
+    if scale > 1:
+        rgb = np.repeat(np.repeat(rgb, scale, axis=0), scale, axis=1)
+    return rgb
+
+
+def legend_html(title: str, ramp: str, lo: float, hi: float, unit: str, ticks: int = 4, note: str = "") -> str:
+    """A small colour bar with tick labels, for the GUI panel."""
+    vals = np.linspace(0.0, 1.0, 24)
+    cols = colormap(vals, name=ramp)[:, :3]
+    stops = ", ".join(f"rgb({r},{g},{b}) {100 * v:.0f}%" for (r, g, b), v in zip(cols, vals))
+    labels = "".join(
+        f"<span>{lo + (hi - lo) * k / ticks:g}{unit}{'+' if k == ticks else ''}</span>" for k in range(ticks + 1))
+    return (
+        f"<div style='font-size:0.8em;margin:2px 0 6px 0'><div><b>{title}</b>{note}</div>"
+        f"<div style='height:10px;border-radius:2px;background:linear-gradient(to right, {stops})'></div>"
+        f"<div style='display:flex;justify-content:space-between'>{labels}</div></div>"
+    )
