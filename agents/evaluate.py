@@ -138,10 +138,16 @@ def evaluate(
     progress: Optional[Callable[[int, int, dict], None]] = None,
     env=None,
     record_paths: bool = False,
+    torch_threads: int = 1,
 ) -> dict[str, Any]:
     """Table 3's figures (and more) for one agent on one stage, as ``eval --json`` prints them."""
+    import torch
+
     from lunar_env.env import LunarRoverEnv
 
+    # One observation at a time: more intra-op threads only fight the physics and any
+    # training beside us (measured: 9 s an episode with 2 threads next to a trainer, 1 s with 1).
+    torch.set_num_threads(torch_threads)
     own = env is None
     if own:
         env = LunarRoverEnv(stage, mode=mode, small=small)

@@ -94,6 +94,9 @@ def _env_factory(stage: str, mode: str, small: bool, overrides: dict[str, Any], 
                 signal.signal(signal.SIGINT, signal.SIG_IGN)
             except ValueError:
                 pass
+        import torch
+
+        torch.set_num_threads(1)  # env workers only step the env; the learner owns the cores
         from lunar_env.env import LunarRoverEnv
 
         env = LunarRoverEnv(stage, mode=mode, small=small, overrides=overrides or None)

@@ -132,8 +132,11 @@ class SceneView:
         # A thin beacon above the rover: a 0.5 m rover is a speck on a 200 m map.
         self.beacon = sc.add_line_segments("/rover/beacon", np.array([[[0, 0, 0.2], [0, 0, 2.5]]], np.float32),
                                            (255, 210, 0), thickness=3.0, thickness_units="screen")
-        self.lidar = sc.add_line_segments("/lidar", np.zeros((180, 2, 3), np.float32), LIDAR_MISS,
-                                          thickness=1.2, thickness_units="screen")
+        # Colours as per-point arrays from the start: viser does not switch a node made
+        # with one colour over to per-segment colours later.
+        self.lidar = sc.add_line_segments("/lidar", np.zeros((180, 2, 3), np.float32),
+                                          np.tile(np.array(LIDAR_MISS, np.uint8), (180, 2, 1)),
+                                          thickness=1.5, thickness_units="screen")
         self._lidar_colours = None
         self._lidar_hits_key: Optional[bytes] = None
         self.goal = sc.add_icosphere("/goal/sphere", radius=1.0, color=(40, 220, 90), opacity=0.45, cast_shadow=False)

@@ -177,6 +177,7 @@ class LabSession:
         self.compare_result: Optional[dict[str, Any]] = None
         self.compare_state = "idle"
         self.astar_path: Optional[np.ndarray] = None  # (N, 3) drawn A* path, or None
+        self._astar_src = None
         self.show_astar = False
         self.drive_live = True
         self.paused = False
@@ -220,6 +221,7 @@ class LabSession:
         self.agent: Any = None
         self.agent_label = "loading…"
         self._agent_catalog: dict[str, tuple[str, Any]] = {}
+        self._cli_agents: dict[str, tuple[str, Any]] = {}
         self.refresh_agents()
         self._initial_agent = self._resolve_initial_agent(agent)
         self._publish()
@@ -253,7 +255,7 @@ class LabSession:
         """Record a one-line message for the browser (and the log); returns it."""
         self.messages.append((time.time(), text, level))
         self.versions.messages += 1
-        getattr(log, "warning" if level == "warn" else level if level in ("info", "error") else "info")(text)
+        {"warn": log.warning, "error": log.error}.get(level, log.info)(text)
         return text
 
     def stage_label(self, stage: Optional[str] = None) -> str:
@@ -416,8 +418,7 @@ class LabSession:
         tr = self.trainer
         if tr is not None and tr.status.active and (tr.run_folder() / "live" / "agent.json").is_file():
             cat[f"training: {tr.status.run} (live)"] = ("live", tr.run_folder() / "live")
-        if self.agent_label not in cat and self.agent_label.startswith("cli: "):
-            cat[self.agent_label] = self._agent_catalog.get(self.agent_label, ("astar", None))
+        cat.update(self._cli_agents)
         if cat != self._agent_catalog:
             self._agent_catalog = cat
             self.versions.agents += 1
@@ -445,7 +446,8 @@ class LabSession:
             # A folder given on the command line (the operator's own shell) is trusted;
             # the browser can only pick labels from the catalog.
             label = f"cli: {p.name}"
-            self._agent_catalog[label] = ("folder", p.resolve())
+            self._cli_agents[label] = ("folder", p.resolve())
+            self.refresh_agents()
             return label
         from agents.store import AgentError
 
@@ -514,30 +516,23 @@ class LabSession:
     def _watch_live(self) -> None:
         """Hot-load the training run's latest policy (its ``live/`` folder) when it changes."""
         tr = self.trainer
-        if tr is None:
+        if tr is None or not tr.status.active or not tr.status.run:
             return
-        live_dir = tr.run_folder() / "live" if tr.status.run else None
-        if tr.status.active and live_dir is not None and (live_dir / "agent.json").is_file():
-            label = f"training: {tr.status.run} (live)"
-            if label not in self._agent_catalog:
-                self.refresh_agents()
-            driving_live = self._live is not None and self._live[0] == label
-            if driving_live:
-                if _mtime(live_dir) > self._live[2] + 1e-6 and not getattr(self, "_live_loading", False):
-                    self._live_loading = True
-
-                    def reload() -> None:
-                        try:
-                            self._request_agent(label, quiet=True)
-                        finally:
-                            self._live_loading = False
-
-                    self._live = (label, live_dir, _mtime(live_dir))
-                    reload()
-            elif self.drive_live and getattr(self, "_auto_live_for", None) != tr.status.run:
-                self._auto_live_for = tr.status.run
+        live_dir = tr.run_folder() / "live"
+        if not (live_dir / "agent.json").is_file():
+            return
+        label = f"training: {tr.status.run} (live)"
+        if label not in self._agent_catalog:
+            self.refresh_agents()
+        if self._live is not None and self._live[0] == label:
+            mtime = _mtime(live_dir)
+            if mtime > self._live[2]:
+                self._live = (label, live_dir, mtime)  # asked for once per new snapshot
                 self._request_agent(label, quiet=True)
-                self.say(f"the rover now drives the latest policy of {tr.status.run} (reloaded as it trains)")
+        elif self.drive_live and getattr(self, "_auto_live_for", None) != tr.status.run:
+            self._auto_live_for = tr.status.run
+            self._request_agent(label, quiet=True)
+            self.say(f"the rover now drives the latest policy of {tr.status.run} (reloaded as it trains)")
 
     # ================================================================ training
     def _training_changed(self, status) -> None:
@@ -729,7 +724,6 @@ class LabSession:
             self._cmds.popleft()()
         self._swap_agent()
         if self.agent is None:
-            self._publish()
             return
         if self._hold > 0:  # linger on the last frame of an episode so viewers see how it ended
             self._hold -= 1
@@ -749,6 +743,8 @@ class LabSession:
             if self._step():
                 break
         if n:
+            if getattr(self.agent, "name", "") == "astar" and getattr(self.agent, "path_xy", None) is not self._astar_src:
+                self._update_astar_path()  # A* replanned
             self._publish()
 
     def _step(self) -> bool:
@@ -789,7 +785,8 @@ class LabSession:
 
     def _update_astar_path(self) -> None:
         """The A* path to draw: the A* agent's own plan, or a plan made for display."""
-        path = getattr(self.agent, "path_xy", None)
+        path = getattr(self.agent, "path_xy", None) if getattr(self.agent, "name", "") == "astar" else None
+        self._astar_src = path
         if path is None and self.show_astar:
             from agents.astar import PlanningError, plan
 
@@ -798,8 +795,7 @@ class LabSession:
             except PlanningError as exc:
                 self.say(f"A*: {exc}", "warn")
                 path = None
-        if path is None or len(path) < 2 or not (self.show_astar or isinstance(getattr(self.agent, "inner", None), object)
-                                                   and getattr(self.agent, "name", "") == "astar"):
+        if path is None or len(path) < 2:
             self.astar_path = None
         else:
             self.astar_path = drape(self.env.hm, np.asarray(path, np.float64), 0.12)
