@@ -64,6 +64,7 @@ class TrainSpec:
     snapshot_every: int = 0  # [steps] also write the live policy to <out>/live/ (0 = never; the viewer uses it)
     max_buffer_gb: float = 4.0  # refuse DQN replay buffers larger than this
     overrides: dict[str, Any] = field(default_factory=dict)  # env settings for every stage
+    init: str = ""  # start from this saved agent's weights (fine-tuning, e.g. in physics mode)
     command: str = ""
     device: str = "auto"
 
@@ -256,6 +257,25 @@ class CurriculumCallback(BaseCallback):
         }
 
 
+def _init_from(model, spec: TrainSpec, pcfg, vec) -> None:
+    """Load a saved agent's weights into ``model`` (same algorithm, network and spaces)."""
+    from .store import AgentError, load_policy, read_agent_info
+
+    info = read_agent_info(Path(spec.init))
+    if (info.get("algo"), info.get("network")) != (spec.algo, pcfg.network) or (
+        info.get("preset", {}).get("separate_networks") != getattr(pcfg, "separate_networks", None)
+    ):
+        raise AgentError(
+            f"--init {spec.init} is a {info.get('algo')} agent with the {info.get('network')} network "
+            f"(preset {info.get('preset_name')}); this run trains {spec.algo} with the {pcfg.network} network "
+            f"and preset {spec.preset}: use the same algorithm, network and preset"
+        )
+    src = load_policy(Path(spec.init), vec.observation_space, vec.action_space)
+    model.policy.load_state_dict(src.model.policy.state_dict())
+    if spec.algo == "dqn":
+        model.q_net_target.load_state_dict(model.q_net.state_dict())
+
+
 def write_state(out: Path, state: TrainState, extra_wall: float = 0.0) -> None:
     d = dataclasses.asdict(state)
     d["wall_s"] = state.wall_s + extra_wall
@@ -329,6 +349,8 @@ def train(spec: TrainSpec, resume: bool = False, progress: Optional[Callable[[di
                                                  tensorboard_log=str(out / "tb"))
         else:
             model = make_model(spec.algo, pcfg, vec, spec.seed, tensorboard_log=str(out / "tb"), device=spec.device)
+            if spec.init:
+                _init_from(model, spec, pcfg, vec)
         meta = {"command": spec.command, "git_revision": git_revision(), "stages": spec.stages,
                 "mode": spec.mode, "seed": spec.seed, "preset_name": spec.preset}
         cb = CurriculumCallback(spec, state, out, meta, progress, stop, pcfg)

@@ -224,6 +224,7 @@ def train(
     window: int = typer.Option(50, min=1, help="Episodes in the promotion window."),
     new_map_every: int = typer.Option(10, min=0, help="Fresh procedural map every N resets (0 = one map per env)."),
     checkpoint_every: int = typer.Option(20_000, min=1, help="Checkpoint interval [steps]."),
+    init: Optional[Path] = typer.Option(None, help="Start from this saved agent's weights (fine-tune)."),
     set_: list[str] = typer.Option([], "--set", help="Env setting for every stage, e.g. --set depth.enabled=false (repeatable)."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
 ) -> None:
@@ -244,12 +245,13 @@ def train(
             + f" --seed {seed} --out {out} --mode {mode}" + (" --small" if small else "")
             + f" --promote-at {promote_at} --window {window} --new-map-every {new_map_every}"
             + f" --checkpoint-every {checkpoint_every}" + "".join(f" --set {s}" for s in set_)
+            + (f" --init {init}" if init else "")
         )
         spec = TrainSpec(
             algo=algo, stages=_split(stages), timesteps=timesteps, preset=preset, network=network, n_envs=n_envs,
             seed=seed, out=str(out), mode=mode, small=small, promote_at=promote_at, window=window,
             new_map_every=new_map_every, checkpoint_every=checkpoint_every, command=command,
-            overrides=parse_settings(set_),
+            overrides=parse_settings(set_), init=str(init) if init else "",
         )
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
     from rich.console import Console
@@ -362,6 +364,46 @@ def compare(
 
         res["plots"] = [str(p) for p in plot_compare(res, detail, plot, run)]
     _emit(res, as_json, format_compare(res) + ("\nplots: " + ", ".join(res["plots"]) if plot else ""))
+
+
+# ------------------------------------------------------------------------ serve
+@app.command()
+def serve(
+    stage: Optional[str] = typer.Option(None, help="Starting stage (scene1-3, test1-5); default scene2, or the DEM with --dem."),
+    agent: str = typer.Option("auto", help="auto (a shipped agent, else A*), astar, random, teleop, a shipped agent's name, or a folder."),
+    dem: Optional[Path] = typer.Option(None, help="A real DEM file (GeoTIFF, PDS3, ISIS3, .npy+sidecar) offered as the 'loaded DEM' stage."),
+    port: int = typer.Option(8080, min=0, max=65535, help="TCP port (the next free one if taken)."),
+    host: Optional[str] = typer.Option(None, help="Bind address. Default 127.0.0.1 (local, no token); any --host (e.g. 0.0.0.0 for a classroom) lets visitors watch and only the operator token change things."),
+    runs_dir: Optional[Path] = typer.Option(None, help="Where training runs and saved agents go (default runs/serve-<time>)."),
+    mode: str = typer.Option("physics", help="Playback dynamics: physics (measured slip) or kinematic."),
+    small: bool = typer.Option(False, help="Use the stages' small variants (quick demos, tests)."),
+    seed: int = typer.Option(0, help="First episode seed."),
+) -> None:
+    """The browser lab: terrain, rover, lidar, depth, live training and safety metrics. Prints the URL."""
+    from app.viewer import serve as run_serve
+
+    if mode not in ("kinematic", "physics"):
+        raise UserError(f"unknown mode '{mode}'; use kinematic or physics")
+    if dem is not None and not dem.is_file():
+        raise UserError(f"--dem {dem}: no such file")
+    run_serve(stage=stage, agent=agent, dem=dem, port=port, host=host, runs_dir=runs_dir, mode=mode, small=small,
+              seed=seed)
+
+
+@app.command("serve-bench")
+def serve_bench(
+    stage: str = typer.Option("scene2", help="Stage to serve."),
+    dem: Optional[Path] = typer.Option(None, help="Serve this DEM instead (the 1 km first-view target)."),
+    train: bool = typer.Option(True, help="Start a training run from the browser and measure while it runs."),
+    seconds: float = typer.Option(20.0, min=3.0, help="Measuring window [s] (after training reports progress)."),
+    port: int = typer.Option(8093, min=1, max=65535, help="Port for the server under test."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
+) -> None:
+    """Measure the lab in headless Chromium: first view, scene updates/s and websocket bytes/s per client, memory."""
+    from app.serve_bench import format_report, run as run_bench
+
+    res = run_bench(stage=stage, dem=dem, train=train, seconds=seconds, port=port, log=_log)
+    _emit(res, as_json, format_report(res))
 
 
 def main() -> None:

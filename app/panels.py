@@ -100,7 +100,7 @@ class Panels:
         with self.tabs["Compare"]:
             self.compare_md = gui.add_markdown(
                 "**Compare** runs PPO, DQN and A* from this episode's start and goal (one episode each, "
-                "in the background) and draws their paths: PPO blue, DQN magenta, A* white.", order=60)
+                "in the background) and draws their paths: PPO blue, DQN violet, A* white.", order=60)
         with gui.add_folder("Messages", order=90, expand_by_default=True):
             self.log_md = gui.add_markdown("", order=1)
         self._slip_key: Optional[tuple] = None
@@ -115,7 +115,8 @@ class Panels:
                 + "<div style='font-size:0.8em'>lidar: <span style='color:rgb(255,70,40)'>■ hit</span> "
                   "<span style='color:rgb(90,170,255)'>■ no return (20 m)</span> · "
                   "<span style='color:rgb(40,220,90)'>● goal (radius d_goal)</span> · "
-                  "<span style='color:#fff'>— A* path</span></div>")
+                  "<span style='color:#fff'>— A* path</span> · "
+                  "<span style='color:rgb(255,0,255)'>| rover beacon</span></div>")
 
     def update_header(self, frame, stage_label: str, provenance: str, terrain: dict[str, Any], status: str) -> None:
         s = frame.snap
@@ -267,7 +268,7 @@ class Panels:
         missing = "  \n".join(f"{k.upper()}: {m}" for k, m in result.get("missing", {}).items())
         self.compare_md.content = (
             f"**Compare** on {result['stage']} ({result['mode']} mode), one episode from the same start and goal. "
-            f"Paths: PPO blue, DQN magenta, A* white.  \n" + head + "\n" + "\n".join(body) +
+            f"Paths: PPO blue, DQN violet, A* white.  \n" + head + "\n" + "\n".join(body) +
             "\n\n[paper's Table 5 in brackets: means over 10 start/goal pairs > 500 m apart on its test scenes, "
             "so expect other numbers on this map]  \n" + agents + ("  \n" + missing if missing else ""))
 

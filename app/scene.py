@@ -30,7 +30,8 @@ TRAIL_CHUNK = 256  # segments per trail node
 TRAIL_LIFT_M = 0.06  # draw the trail this far above the ground (not hidden in the surface)
 LIDAR_HIT = (255, 70, 40)
 LIDAR_MISS = (90, 170, 255)
-AGENT_COLOURS = {"ppo": (40, 120, 255), "dqn": (230, 60, 220), "astar": (250, 250, 250)}
+AGENT_COLOURS = {"ppo": (40, 120, 255), "dqn": (150, 90, 255), "astar": (250, 250, 250)}
+BEACON_RGB = (255, 0, 255)
 
 
 def rover_mesh(urdf_path: str):
@@ -129,9 +130,10 @@ class SceneView:
         sc.add_light_hemisphere("/light/sky", sky_color=(235, 235, 255), ground_color=(60, 55, 50), intensity=1.2)
         self.rover = sc.add_frame("/rover", show_axes=False)
         self.rover_body = sc.add_mesh_trimesh("/rover/body", rover_mesh(urdf_path()))
-        # A thin beacon above the rover: a 0.5 m rover is a speck on a 200 m map.
+        # A magenta beacon above the rover: a 0.5 m rover is a speck on a 200 m map, and
+        # no terrain, ray or path colour is magenta (the browser tests look for it).
         self.beacon = sc.add_line_segments("/rover/beacon", np.array([[[0, 0, 0.2], [0, 0, 2.5]]], np.float32),
-                                           (255, 210, 0), thickness=3.0, thickness_units="screen")
+                                           BEACON_RGB, thickness=3.0, thickness_units="screen")
         # Colours as per-point arrays from the start: viser does not switch a node made
         # with one colour over to per-segment colours later.
         self.lidar = sc.add_line_segments("/lidar", np.zeros((180, 2, 3), np.float32),

@@ -212,3 +212,14 @@ def test_ctrl_c_saves_and_exits_cleanly(tmp_path):
     state = json.loads((out / "progress.json").read_text())
     assert state["timesteps"] > 0 and not state["done"]
     assert (out / "checkpoint" / "model.zip").exists() and (out / "agent.json").exists()
+
+
+def test_init_from_a_saved_agent(tmp_path):
+    train(_spec(tmp_path, "base", timesteps=64))
+    s = train(_spec(tmp_path, "ft", timesteps=64, init=str(tmp_path / "base"), mode="physics"))
+    assert s["timesteps"] >= 64
+    import yaml
+
+    assert yaml.safe_load((tmp_path / "ft" / "config.yaml").read_text())["spec"]["init"].endswith("base")
+    with pytest.raises(AgentError, match="same algorithm, network and preset"):
+        train(_spec(tmp_path, "bad", timesteps=64, init=str(tmp_path / "base"), network="light"))

@@ -1,0 +1,170 @@
+"""Driving the lab in a real headless browser (Playwright + Chromium): tests and ``serve-bench``.
+
+One place for the browser flags, for finding viser's controls by their labels, for
+reading the websocket traffic a page receives, and for checking what the 3D canvas
+shows. Chromium renders WebGL through SwiftShader here (1-3 fps, ~1 GB), so callers
+keep sessions few and short.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import re
+import shutil
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Optional
+
+import numpy as np
+
+CHROMIUM = os.environ.get("LUNAR_DEMO_CHROMIUM", "/usr/bin/chromium")
+FLAGS = [
+    "--headless=new", "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
+    "--disable-background-networking", "--disable-component-update", "--disable-sync", "--no-first-run",
+]
+
+
+def unavailable() -> Optional[str]:
+    """Why a browser cannot be driven here, or None when it can."""
+    try:
+        import playwright.sync_api  # noqa: F401
+    except ImportError:
+        return "playwright is not installed (pip install 'lunar-demo[test]')"
+    if not (os.path.isfile(CHROMIUM) or shutil.which(CHROMIUM)):
+        return f"no Chromium at {CHROMIUM} (apt install chromium, or set LUNAR_DEMO_CHROMIUM)"
+    return None
+
+
+def launch(playwright):
+    return playwright.chromium.launch(executable_path=CHROMIUM, args=FLAGS, headless=True)
+
+
+@dataclass
+class Traffic:
+    """Websocket frames a page received: times, sizes and whether each moved the rover."""
+
+    t0: float = field(default_factory=time.monotonic)
+    frames: list[tuple[float, int, bool]] = field(default_factory=list)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def add(self, payload: Any) -> None:
+        data = payload if isinstance(payload, (bytes, bytearray)) else str(payload).encode()
+        rover = _moves_rover(bytes(data))
+        with self.lock:
+            self.frames.append((time.monotonic(), len(data), rover))
+
+    def rates(self, since: float, until: Optional[float] = None) -> dict[str, float]:
+        """Rover-pose updates per second, frames per second and bytes per second in [since, until]."""
+        until = until or time.monotonic()
+        with self.lock:
+            fr = [f for f in self.frames if since <= f[0] <= until]
+        dt = max(until - since, 1e-9)
+        return {"scene_updates_per_s": sum(1 for f in fr if f[2]) / dt, "frames_per_s": len(fr) / dt,
+                "bytes_per_s": sum(f[1] for f in fr) / dt, "seconds": dt}
+
+
+def _moves_rover(data: bytes) -> bool:
+    """Does this viser frame (zstd msgpack header + binary buffers) carry a pose of /rover?"""
+    try:
+        import msgspec
+        import zstandard
+
+        n = int.from_bytes(data[0:8], "little")
+        c = int.from_bytes(data[8:16], "little")
+        inner = zstandard.ZstdDecompressor().decompress(data[16 : 16 + c], max_output_size=n)
+        msgs = msgspec.msgpack.decode(inner).get("messages", ())
+    except Exception:  # noqa: BLE001 - not a viser frame
+        return False
+    return any(isinstance(m, dict) and m.get("name") == "/rover" and "Position" in str(m.get("type", ""))
+               for m in msgs)
+
+
+class LabPage:
+    """A browser tab on the lab, with helpers that find viser's controls by label."""
+
+    def __init__(self, browser, url: str, width: int = 1400, height: int = 900, traffic: bool = False) -> None:
+        self.page = browser.new_page(viewport={"width": width, "height": height})
+        self.traffic = Traffic() if traffic else None
+        if self.traffic is not None:
+            self.page.on("websocket", lambda ws: ws.on("framereceived", self.traffic.add))
+        self.page.goto(url)
+
+    # ---------------------------------------------------------------- waiting
+    def wait_text(self, text: str, timeout: float = 30.0) -> None:
+        self.page.get_by_text(text, exact=False).first.wait_for(timeout=timeout * 1000)
+
+    def wait_for(self, predicate, timeout: float = 30.0, every: float = 0.5, what: str = "condition"):
+        t_end = time.monotonic() + timeout
+        while True:
+            v = predicate()
+            if v:
+                return v
+            if time.monotonic() > t_end:
+                raise TimeoutError(f"timed out after {timeout:.0f} s waiting for {what}")
+            time.sleep(every)
+
+    def panel_text(self) -> str:
+        return self.page.inner_text("body")
+
+    def dismiss_notifications(self) -> None:
+        for b in self.page.locator("button.mantine-Notification-closeButton, .mantine-Notification-root button").all():
+            try:
+                b.click(timeout=500)
+            except Exception:  # noqa: BLE001 - gone already
+                pass
+
+    # ---------------------------------------------------------------- controls
+    def tab(self, name: str) -> None:
+        self.page.get_by_role("tab", name=name, exact=True).click()
+
+    def select(self, label: str, option: str) -> None:
+        self.page.get_by_label(label, exact=True).click()
+        self.page.get_by_role("option", name=option, exact=True).click()
+
+    def control(self, label: str):
+        """The element a viser label points at (its ``for`` id): an input, or a slider's root."""
+        lab = self.page.locator("label").filter(has_text=re.compile("^" + re.escape(label) + "$")).first
+        return self.page.locator(f'[id="{lab.get_attribute("for")}"]')
+
+    def set_number(self, label: str, value: float) -> None:
+        """Type into a slider's number box (or a number input) and commit with Tab."""
+        target = self.control(label)
+        box = target if target.evaluate("e => e.tagName") == "INPUT" else \
+            target.locator("xpath=following-sibling::*//input").first
+        box.fill(str(value))
+        box.press("Tab")
+
+    def fill(self, label: str, text: str) -> None:
+        box = self.page.get_by_label(label, exact=True)
+        box.fill(text)
+        box.press("Enter")
+
+    def click(self, name: str) -> None:
+        self.page.get_by_role("button", name=name, exact=True).click()
+
+    def is_disabled(self, label: str) -> bool:
+        return bool(self.page.get_by_label(label, exact=True).is_disabled())
+
+    # ---------------------------------------------------------------- canvas
+    def canvas_rgb(self) -> np.ndarray:
+        from PIL import Image
+
+        png = self.page.locator("canvas").first.screenshot()
+        return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
+
+    def screenshot(self, path: str) -> str:
+        self.page.screenshot(path=path)
+        return path
+
+
+def canvas_report(rgb: np.ndarray) -> dict[str, float]:
+    """What a canvas shows: non-background fraction, colour spread, pixels of the rover's magenta beacon."""
+    img = rgb.astype(np.int32)
+    bg = np.median(img[:8].reshape(-1, 3), axis=0)  # the sky at the top edge
+    diff = np.abs(img - bg).sum(axis=-1)
+    non_bg = float((diff > 40).mean())
+    r, g, b = img[..., 0], img[..., 1], img[..., 2]
+    rover = int(((r > 170) & (b > 170) & (g < 110)).sum())  # app.scene.BEACON_RGB
+    return {"non_background": non_bg, "std": float(img.std()), "rover_pixels": rover}
