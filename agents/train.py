@@ -67,6 +67,7 @@ class TrainSpec:
     init: str = ""  # start from this saved agent's weights (fine-tuning, e.g. in physics mode)
     command: str = ""
     device: str = "auto"
+    torch_threads: int = 1  # intra-op threads of the learner; more only pays on idle cores
 
 
 @dataclass
@@ -328,6 +329,11 @@ def train(spec: TrainSpec, resume: bool = False, progress: Optional[Callable[[di
     if spec.timesteps < 1:
         raise TrainError("--timesteps must be at least 1")
 
+    import torch
+
+    # OpenMP threads that spin-wait on a busy 2-core machine (env workers, the viewer)
+    # slowed the learner ~10x here; one thread is the safe default.
+    torch.set_num_threads(max(1, int(spec.torch_threads)))
     overrides = {k: v for k, v in (("network", spec.network), ("n_envs", spec.n_envs)) if v is not None}
     pcfg = preset(spec.algo, spec.preset, **overrides)
     out.mkdir(parents=True, exist_ok=True)

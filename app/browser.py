@@ -84,7 +84,7 @@ def _moves_rover(data: bytes) -> bool:
 class LabPage:
     """A browser tab on the lab, with helpers that find viser's controls by label."""
 
-    def __init__(self, browser, url: str, width: int = 1400, height: int = 900, traffic: bool = False) -> None:
+    def __init__(self, browser, url: str, width: int = 1280, height: int = 800, traffic: bool = False) -> None:
         self.page = browser.new_page(viewport={"width": width, "height": height})
         self.traffic = Traffic() if traffic else None
         if self.traffic is not None:

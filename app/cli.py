@@ -225,6 +225,7 @@ def train(
     new_map_every: int = typer.Option(10, min=0, help="Fresh procedural map every N resets (0 = one map per env)."),
     checkpoint_every: int = typer.Option(20_000, min=1, help="Checkpoint interval [steps]."),
     init: Optional[Path] = typer.Option(None, help="Start from this saved agent's weights (fine-tune)."),
+    torch_threads: int = typer.Option(1, min=1, help="Learner's torch threads (1 is fastest on a busy 2-core machine)."),
     set_: list[str] = typer.Option([], "--set", help="Env setting for every stage, e.g. --set depth.enabled=false (repeatable)."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
 ) -> None:
@@ -251,7 +252,7 @@ def train(
             algo=algo, stages=_split(stages), timesteps=timesteps, preset=preset, network=network, n_envs=n_envs,
             seed=seed, out=str(out), mode=mode, small=small, promote_at=promote_at, window=window,
             new_map_every=new_map_every, checkpoint_every=checkpoint_every, command=command,
-            overrides=parse_settings(set_), init=str(init) if init else "",
+            overrides=parse_settings(set_), init=str(init) if init else "", torch_threads=torch_threads,
         )
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
     from rich.console import Console

@@ -18,7 +18,7 @@ from typing import Any, Optional
 
 import numpy as np
 
-from .scene import SLIP_MAX, SLOPE_MAX_DEG, depth_image, legend_html
+from .scene import SLIP_MAX, SLIP_STOPS, SLOPE_MAX_DEG, depth_image, legend_html, slope_stops
 
 _PLOT_HEIGHT = 170
 _X = {"x": {"time": False}}
@@ -110,8 +110,8 @@ class Panels:
     @staticmethod
     def _legends(mode: str) -> str:
         note = "" if mode == "physics" else " — kinematic mode measures no slip (switch to physics)"
-        return (legend_html("terrain slope", "slope", 0.0, SLOPE_MAX_DEG, "°")
-                + legend_html("trail: measured slip ratio", "slope", 0.0, SLIP_MAX, "", note=note)
+        return (legend_html("terrain slope", slope_stops(), 0.0, SLOPE_MAX_DEG, "°")
+                + legend_html("trail: measured slip ratio", SLIP_STOPS, 0.0, SLIP_MAX, "", note=note)
                 + "<div style='font-size:0.8em'>lidar: <span style='color:rgb(255,70,40)'>■ hit</span> "
                   "<span style='color:rgb(90,170,255)'>■ no return (20 m)</span> · "
                   "<span style='color:rgb(40,220,90)'>● goal (radius d_goal)</span> · "

@@ -102,9 +102,27 @@ def polyline_segments(pts: np.ndarray) -> np.ndarray:
     return np.stack([pts[:-1], pts[1:]], axis=1)
 
 
+#: Trail ramp (position, r, g, b): cyan (no slip) → yellow → red; unlike the slope ramp's
+#: greens it stands out on the terrain.
+SLIP_STOPS = ((0.0, 80, 210, 255), (0.35, 255, 250, 90), (0.7, 255, 140, 30), (1.0, 235, 30, 30))
+
+
+def ramp(values: np.ndarray, stops=SLIP_STOPS) -> np.ndarray:
+    """Values in [0, 1] (clipped) → uint8 RGB through (position, r, g, b) stops."""
+    st = np.asarray(stops, np.float64)
+    v = np.clip(np.asarray(values, np.float64), 0.0, 1.0)
+    return np.stack([np.interp(v, st[:, 0], st[:, k]) for k in (1, 2, 3)], axis=-1).astype(np.uint8)
+
+
+def slope_stops(n: int = 12) -> tuple:
+    """The terrain's slope ramp (lunar_env.terrain.colormap) as stops, for the legend."""
+    v = np.linspace(0.0, 1.0, n)
+    return tuple((float(x), *map(int, c[:3])) for x, c in zip(v, colormap(v)))
+
+
 def slip_colours(slip: np.ndarray) -> np.ndarray:
     """(N,) measured slip → (N, 2, 3) uint8 segment colours."""
-    rgb = colormap(np.asarray(slip, np.float64) / SLIP_MAX)[:, :3]
+    rgb = ramp(np.asarray(slip, np.float64) / SLIP_MAX)
     return np.repeat(rgb[:, None, :], 2, axis=1)
 
 
@@ -284,15 +302,13 @@ def depth_image(depth_m: np.ndarray, range_max: float = 10.0, scale: int = 2) ->
     return rgb
 
 
-def legend_html(title: str, ramp: str, lo: float, hi: float, unit: str, ticks: int = 4, note: str = "") -> str:
+def legend_html(title: str, stops, lo: float, hi: float, unit: str, ticks: int = 4, note: str = "") -> str:
     """A small colour bar with tick labels, for the GUI panel."""
-    vals = np.linspace(0.0, 1.0, 24)
-    cols = colormap(vals, name=ramp)[:, :3]
-    stops = ", ".join(f"rgb({r},{g},{b}) {100 * v:.0f}%" for (r, g, b), v in zip(cols, vals))
+    grad = ", ".join(f"rgb({r},{g},{b}) {100 * v:.0f}%" for v, r, g, b in stops)
     labels = "".join(
         f"<span>{lo + (hi - lo) * k / ticks:g}{unit}{'+' if k == ticks else ''}</span>" for k in range(ticks + 1))
     return (
         f"<div style='font-size:0.8em;margin:2px 0 6px 0'><div><b>{title}</b>{note}</div>"
-        f"<div style='height:10px;border-radius:2px;background:linear-gradient(to right, {stops})'></div>"
+        f"<div style='height:10px;border-radius:2px;background:linear-gradient(to right, {grad})'></div>"
         f"<div style='display:flex;justify-content:space-between'>{labels}</div></div>"
     )
