@@ -15,6 +15,7 @@ from typing import Any, Callable, Optional
 import numpy as np
 
 from .metrics import EpisodeStats, aggregate
+from .store import PolicyAgent
 
 EVAL_MAP_SEED_BASE = 2**40  # above every training map seed (those are < 2**31)
 
@@ -39,8 +40,9 @@ class RandomAgent:
     def __init__(self, seed: int = 0) -> None:
         self.rng = np.random.default_rng(seed)
 
-    def reset(self, env) -> None:
-        pass
+    def reset(self, env, seed: int | None = None) -> None:
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
 
     def act(self, obs, env=None) -> int:
         return int(self.rng.integers(10))
@@ -56,7 +58,7 @@ class AStarFollower:
 
         self.inner = AStarAgent(**kwargs)
 
-    def reset(self, env) -> None:
+    def reset(self, env, seed: int | None = None) -> None:
         self.inner.reset(env)
 
     def act(self, obs, env) -> int:
@@ -82,7 +84,7 @@ def resolve_agent_path(spec: str) -> Path:
                      "also valid: astar, random")
 
 
-def make_agent(spec: str, env, seed: int = 0):
+def make_agent(spec: str, env, seed: int = 0, greedy: bool | None = None):
     """An agent from a spec: ``astar``, ``random``, a saved-agent folder or a shipped name."""
     if spec == "astar":
         return AStarFollower()
@@ -91,7 +93,7 @@ def make_agent(spec: str, env, seed: int = 0):
     from .store import load_policy
 
     folder = resolve_agent_path(spec)
-    return load_policy(folder, env.observation_space, env.action_space, name=folder.name)
+    return load_policy(folder, env.observation_space, env.action_space, name=folder.name, greedy=greedy)
 
 
 def run_episode(env, agent, seed: int, map_seed: Optional[int], options: Optional[dict] = None,
@@ -101,7 +103,7 @@ def run_episode(env, agent, seed: int, map_seed: Optional[int], options: Optiona
     if map_seed is not None:
         opts["map_seed"] = map_seed
     obs, info = env.reset(seed=seed, options=opts)
-    agent.reset(env)
+    agent.reset(env, seed)
     stats = EpisodeStats(env.cfg.control_dt)
     stats.start(info)
     slip_trace = []
@@ -139,6 +141,7 @@ def evaluate(
     env=None,
     record_paths: bool = False,
     torch_threads: int = 1,
+    greedy: bool | None = None,
 ) -> dict[str, Any]:
     """Table 3's figures (and more) for one agent on one stage, as ``eval --json`` prints them."""
     import torch
@@ -151,7 +154,7 @@ def evaluate(
     own = env is None
     if own:
         env = LunarRoverEnv(stage, mode=mode, small=small)
-    agent = make_agent(agent_spec, env, seed)
+    agent = make_agent(agent_spec, env, seed, greedy=greedy)
     t0 = time.perf_counter()
     recs = []
     procedural = env._fixed_map is None
@@ -171,6 +174,7 @@ def evaluate(
         "stage": env.cfg.name,
         "mode": env.cfg.mode,
         "seed": seed,
+        "actions": ("greedy" if agent.greedy else "sampled") if isinstance(agent, PolicyAgent) else "planner",
         **aggregate(recs),
         "terrain": env.hm.provenance.describe() if env.hm is not None else "",
         "wall_s": time.perf_counter() - t0,
@@ -245,7 +249,8 @@ def format_eval(res: dict[str, Any]) -> str:
         ("mean max roll [deg]", f"{res['max_roll_deg']:.2f}", "—"),
         ("mean episode time [s]", f"{res['episode_time_s']:.1f}", "—"),
     ]
-    head = f"{res['agent']} on {res['stage']} ({res['mode']} mode), {res['episodes']} episodes, seed {res['seed']}"
+    head = (f"{res['agent']} on {res['stage']} ({res['mode']} mode, actions {res.get('actions', '?')}), "
+            f"{res['episodes']} episodes, seed {res['seed']}")
     lines = [head, f"{'':38} {'ours':>12} {'paper':>10}"]
     lines += [f"{a:38} {b:>12} {c:>10}" for a, b, c in rows]
     fails = ", ".join(f"{k} {v}" for k, v in res["failures"].items()) or "none"

@@ -127,19 +127,30 @@ def _json_default(o: Any) -> Any:
 
 
 class PolicyAgent:
-    """A trained PPO/DQN policy acting greedily (deterministic) in an env."""
+    """A trained PPO/DQN policy acting in an env.
 
-    def __init__(self, model, info: dict[str, Any], name: str) -> None:
+    PPO samples its softmax action distribution (the paper's Figure 5 output), DQN takes
+    the arg-max Q (its ε-greedy exploration off); ``greedy=True`` makes PPO take the
+    most likely action instead. Measured on scene1 (physics, 20 episodes): a PPO policy
+    that succeeds 20/20 sampling reached the goal 3/20 greedy, because with only ±0.5 and
+    ±1 rad/s to choose from, fine steering is a mixture of actions. Sampling is seeded
+    per episode (``reset(env, seed)``), so evaluations are reproducible.
+    """
+
+    def __init__(self, model, info: dict[str, Any], name: str, greedy: bool | None = None) -> None:
         self.model = model
         self.info = info
         self.name = name
         self.algo = info.get("algo", "?")
+        self.greedy = (self.algo == "dqn") if greedy is None else bool(greedy)
 
-    def reset(self, env) -> None:  # noqa: D401 - nothing to plan
-        """Called at each episode start (policies keep no state)."""
+    def reset(self, env, seed: int | None = None) -> None:
+        """Called at each episode start; seeds the action sampling."""
+        if seed is not None:
+            th.manual_seed(int(seed))
 
     def act(self, obs, env=None) -> int:
-        action, _ = self.model.predict(obs, deterministic=True)
+        action, _ = self.model.predict(obs, deterministic=self.greedy)
         return int(action)
 
 
@@ -154,7 +165,8 @@ def read_agent_info(folder: Path) -> dict[str, Any]:
         raise AgentError(f"{meta} is unreadable or corrupt ({exc}); retrain or restore the agent") from None
 
 
-def load_policy(folder: Path, observation_space: gym.Space, action_space: gym.Space, name: str | None = None) -> PolicyAgent:
+def load_policy(folder: Path, observation_space: gym.Space, action_space: gym.Space, name: str | None = None,
+                greedy: bool | None = None) -> PolicyAgent:
     """Load a saved agent for an env with these spaces.
 
     Raises:
@@ -187,7 +199,7 @@ def load_policy(folder: Path, observation_space: gym.Space, action_space: gym.Sp
     except (RuntimeError, OSError, EOFError, Exception) as exc:  # noqa: BLE001 - torch raises many kinds
         raise AgentError(f"agent {folder}: policy.pt does not load ({str(exc).splitlines()[0]})") from None
     model.policy.set_training_mode(False)
-    return PolicyAgent(model, info, name or folder.name)
+    return PolicyAgent(model, info, name or folder.name, greedy=greedy)
 
 
 def list_agents(*roots: Path) -> dict[str, Path]:

@@ -65,8 +65,11 @@ class Traffic:
                 "bytes_per_s": sum(f[1] for f in fr) / dt, "seconds": dt}
 
 
-def _moves_rover(data: bytes) -> bool:
-    """Does this viser frame (zstd msgpack header + binary buffers) carry a pose of /rover?"""
+def decode_frame(data: bytes) -> list[dict[str, Any]]:
+    """The messages of one server→browser viser frame (8-byte sizes, zstd msgpack, raw buffers).
+
+    Binary arrays stay as placeholders; names, types and small props are readable.
+    """
     try:
         import msgspec
         import zstandard
@@ -76,9 +79,13 @@ def _moves_rover(data: bytes) -> bool:
         inner = zstandard.ZstdDecompressor().decompress(data[16 : 16 + c], max_output_size=n)
         msgs = msgspec.msgpack.decode(inner).get("messages", ())
     except Exception:  # noqa: BLE001 - not a viser frame
-        return False
-    return any(isinstance(m, dict) and m.get("name") == "/rover" and "Position" in str(m.get("type", ""))
-               for m in msgs)
+        return []
+    return [m for m in msgs if isinstance(m, dict)]
+
+
+def _moves_rover(data: bytes) -> bool:
+    """Does this frame carry a new pose of the rover?"""
+    return any(m.get("name") == "/rover" and "Position" in str(m.get("type", "")) for m in decode_frame(data))
 
 
 class LabPage:
@@ -95,6 +102,10 @@ class LabPage:
     def wait_text(self, text: str, timeout: float = 30.0) -> None:
         self.page.get_by_text(text, exact=False).first.wait_for(timeout=timeout * 1000)
 
+    def pause(self, seconds: float) -> None:
+        """Wait while Playwright keeps delivering events (``time.sleep`` would hold them back)."""
+        self.page.wait_for_timeout(seconds * 1000)
+
     def wait_for(self, predicate, timeout: float = 30.0, every: float = 0.5, what: str = "condition"):
         t_end = time.monotonic() + timeout
         while True:
@@ -103,7 +114,7 @@ class LabPage:
                 return v
             if time.monotonic() > t_end:
                 raise TimeoutError(f"timed out after {timeout:.0f} s waiting for {what}")
-            time.sleep(every)
+            self.pause(every)
 
     def panel_text(self) -> str:
         return self.page.inner_text("body")
@@ -116,12 +127,14 @@ class LabPage:
                 pass
 
     # ---------------------------------------------------------------- controls
+    # Clicks are forced: Playwright's actionability checks wait for animation frames, and
+    # a SwiftShader page draws about one a second; callers wait for the server's effect.
     def tab(self, name: str) -> None:
-        self.page.get_by_role("tab", name=name, exact=True).click()
+        self.page.get_by_role("tab", name=name, exact=True).click(force=True)
 
     def select(self, label: str, option: str) -> None:
-        self.page.get_by_label(label, exact=True).click()
-        self.page.get_by_role("option", name=option, exact=True).click()
+        self.page.get_by_label(label, exact=True).click(force=True)
+        self.page.get_by_role("option", name=option, exact=True).click(force=True)
 
     def control(self, label: str):
         """The element a viser label points at (its ``for`` id): an input, or a slider's root."""
@@ -142,16 +155,27 @@ class LabPage:
         box.press("Enter")
 
     def click(self, name: str) -> None:
-        self.page.get_by_role("button", name=name, exact=True).click()
+        self.page.get_by_role("button", name=name, exact=True).click(force=True)
 
     def is_disabled(self, label: str) -> bool:
         return bool(self.page.get_by_label(label, exact=True).is_disabled())
 
     # ---------------------------------------------------------------- canvas
     def canvas_rgb(self) -> np.ndarray:
+        """The 3D view's pixels (the largest canvas on the page; plots are canvases too)."""
         from PIL import Image
 
-        png = self.page.locator("canvas").first.screenshot()
+        box = self.page.evaluate("""() => {
+            let best = null, area = 0;
+            for (const c of document.querySelectorAll('canvas')) {
+                const r = c.getBoundingClientRect();
+                if (r.width * r.height > area) { area = r.width * r.height; best = r; }
+            }
+            return best && {x: best.x, y: best.y, width: best.width, height: best.height};
+        }""")
+        if not box:
+            return np.zeros((1, 1, 3), np.uint8)
+        png = self.page.screenshot(clip=box)
         return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
 
     def screenshot(self, path: str) -> str:
@@ -160,11 +184,12 @@ class LabPage:
 
 
 def canvas_report(rgb: np.ndarray) -> dict[str, float]:
-    """What a canvas shows: non-background fraction, colour spread, pixels of the rover's magenta beacon."""
+    """What a canvas shows: lit non-background fraction, colour spread, pixels of the rover's magenta beacon."""
     img = rgb.astype(np.int32)
     bg = np.median(img[:8].reshape(-1, 3), axis=0)  # the sky at the top edge
     diff = np.abs(img - bg).sum(axis=-1)
-    non_bg = float((diff > 40).mean())
+    # Lit terrain: unlike the background and unlit (black) geometry, it has some brightness.
+    non_bg = float(((diff > 40) & (img.max(axis=-1) > 70)).mean())
     r, g, b = img[..., 0], img[..., 1], img[..., 2]
     rover = int(((r > 170) & (b > 170) & (g < 110)).sum())  # app.scene.BEACON_RGB
     return {"non_background": non_bg, "std": float(img.std()), "rover_pixels": rover}

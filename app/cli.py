@@ -298,6 +298,7 @@ def eval_cmd(
     seed: int = typer.Option(0, help="First episode seed; the same seeds give every agent the same tasks."),
     mode: str = typer.Option("physics", help="Dynamics: physics (measured slip) or kinematic."),
     small: bool = typer.Option(False, help="Use the stage's small variant."),
+    greedy: Optional[bool] = typer.Option(None, "--greedy/--sample", help="PPO: most likely action, or sample the policy (default: PPO samples, DQN is greedy)."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
 ) -> None:
     """Table 3's figures for one agent: success, path length, slip (measured and model), attitude."""
@@ -309,7 +310,7 @@ def eval_cmd(
         if k == n or k % max(1, n // 20) == 0:
             _log(f"eval: {k}/{n} episodes")
 
-    res = evaluate(agent, stage, episodes=episodes, seed=seed, mode=mode, small=small, progress=prog)
+    res = evaluate(agent, stage, episodes=episodes, seed=seed, mode=mode, small=small, progress=prog, greedy=greedy)
     _emit(res, as_json, format_eval(res))
 
 

@@ -95,7 +95,9 @@ class Panels:
             self.train_md = gui.add_markdown("No training yet. Pick an algorithm, preset and budget, then **Train**.",
                                              order=61)
             self.train_plot = gui.add_uplot(
-                (np.zeros(0), np.zeros(0)), (_series("timesteps", "#aaa"), _series("success rate (window)", "#3c9")),
+                (np.zeros(0), np.zeros(0), np.zeros(0)),
+                (_series("seconds", "#aaa"), _series("timesteps / budget", "#6cf"),
+                 _series("success rate (window)", "#3c9")),
                 title="Training progress", scales={**_X, "y": {"range": (0, 1)}}, height=_PLOT_HEIGHT, order=62)
         with self.tabs["Compare"]:
             self.compare_md = gui.add_markdown(
@@ -113,7 +115,7 @@ class Panels:
         return (legend_html("terrain slope", slope_stops(), 0.0, SLOPE_MAX_DEG, "°")
                 + legend_html("trail: measured slip ratio", SLIP_STOPS, 0.0, SLIP_MAX, "", note=note)
                 + "<div style='font-size:0.8em'>lidar: <span style='color:rgb(255,70,40)'>■ hit</span> "
-                  "<span style='color:rgb(90,170,255)'>■ no return (20 m)</span> · "
+                  "<span style='color:rgb(60,120,220)'>■ no return (20 m)</span> · "
                   "<span style='color:rgb(40,220,90)'>● goal (radius d_goal)</span> · "
                   "<span style='color:#fff'>— A* path</span> · "
                   "<span style='color:rgb(255,0,255)'>| rover beacon</span></div>")
@@ -231,9 +233,9 @@ class Panels:
         elif st.message:
             lines.append(st.message)
         self.train_md.content = "  \n".join(lines)
-        if len(st.history) >= 1:
-            hist = st.history[-400:]
-            self.train_plot.data = (np.array([h[0] for h in hist], np.float64), np.array([h[1] for h in hist], np.float64))
+        if st.history:
+            h = np.array([(t, n / max(st.total, 1), sr) for t, n, sr, _loss in st.history[-400:]], np.float64)
+            self.train_plot.data = (h[:, 0], h[:, 1], h[:, 2])
 
     # ------------------------------------------------------------------ compare
     def update_compare(self, result: Optional[dict[str, Any]], state: str) -> None:

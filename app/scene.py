@@ -29,7 +29,7 @@ SLIP_MAX = 0.3
 TRAIL_CHUNK = 256  # segments per trail node
 TRAIL_LIFT_M = 0.06  # draw the trail this far above the ground (not hidden in the surface)
 LIDAR_HIT = (255, 70, 40)
-LIDAR_MISS = (90, 170, 255)
+LIDAR_MISS = (60, 120, 220)
 AGENT_COLOURS = {"ppo": (40, 120, 255), "dqn": (150, 90, 255), "astar": (250, 250, 250)}
 BEACON_RGB = (255, 0, 255)
 
@@ -145,7 +145,10 @@ class SceneView:
         self.terrain_step = 1
         self.terrain_vertices = 0
         self._terrain: dict[str, Any] = {}
-        sc.add_light_hemisphere("/light/sky", sky_color=(235, 235, 255), ground_color=(60, 55, 50), intensity=1.2)
+        # No environment map and no shadows: an HDRI costs a PMREM pass and shadows a second
+        # render of a 300k-triangle mesh, which software WebGL (no GPU) cannot afford.
+        sc.configure_environment_map(None)
+        sc.configure_default_lights(enabled=True, cast_shadow=False)
         self.rover = sc.add_frame("/rover", show_axes=False)
         self.rover_body = sc.add_mesh_trimesh("/rover/body", rover_mesh(urdf_path()))
         # A magenta beacon above the rover: a 0.5 m rover is a speck on a 200 m map, and

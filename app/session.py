@@ -192,6 +192,7 @@ class LabSession:
         self._loaded: collections.deque[tuple[str, Any]] = collections.deque()
         self._live: Optional[tuple[str, Path, float]] = None  # (label, folder, mtime loaded)
         self._seq = 0
+        self._frame_cv = threading.Condition()
         self.seed = int(seed)
         self.next_seed = int(seed)
         self.episode = 0
@@ -801,10 +802,16 @@ class LabSession:
             self.astar_path = drape(self.env.hm, np.asarray(path, np.float64), 0.12)
         self.versions.paths += 1
 
+    def wait_frame(self, seq: int, timeout: float) -> "Frame":
+        """The latest frame, waiting up to ``timeout`` s for one newer than ``seq``."""
+        with self._frame_cv:
+            self._frame_cv.wait_for(lambda: self.frame.seq != seq, timeout)
+            return self.frame
+
     def _publish(self) -> None:
         self._seq += 1
         r = self.env.cfg.reward
-        self.frame = Frame(
+        frame = Frame(
             seq=self._seq,
             snap=self.env.snapshot(),
             episode=self.episode,
@@ -816,6 +823,9 @@ class LabSession:
             reward=dataclasses.asdict(r),
             map_version=self.versions.map,
         )
+        with self._frame_cv:
+            self.frame = frame
+            self._frame_cv.notify_all()
 
 
 # ---------------------------------------------------------------------- helpers

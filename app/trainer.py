@@ -97,8 +97,8 @@ class TrainingStatus:
     message: str = ""  # last event or error, one line
     error: str = ""  # the error string of a crash ("" when none)
     started_at: float = 0.0
-    #: (timesteps, success rate, loss) reports for the progress plot.
-    history: list[tuple[int, float, Optional[float]]] = dataclasses.field(default_factory=list)
+    #: (seconds since start, timesteps, success rate, loss) of each report, for the progress plot.
+    history: list[tuple[float, int, float, Optional[float]]] = dataclasses.field(default_factory=list)
 
     @property
     def active(self) -> bool:
@@ -196,7 +196,7 @@ class TrainingManager:
             self._queue = self.ctx.Queue(maxsize=1000)
             self._stop_event = self.ctx.Event()
             self._proc = self.ctx.Process(target=self.worker, args=(spec, self._queue, self._stop_event),
-                                          name=f"lunar-demo-{run}", daemon=True)
+                                          name=f"lunar-demo-{run}", daemon=False)  # its SubprocVecEnv has children
             self.status = TrainingStatus(
                 state="starting", run=run, algo=fields["algo"], preset=fields["preset"],
                 stages=tuple(fields["stages"]), total=total, started_at=time.time(),
@@ -301,7 +301,7 @@ class TrainingManager:
                 st.loss = float(loss) if loss is not None else st.loss
                 st.success_rate = float(msg.get("success_rate", st.success_rate) or 0.0)
                 st.stage = str(msg.get("stage", st.stage))
-                st.history.append((st.timesteps, st.success_rate, st.loss))
+                st.history.append((time.time() - st.started_at, st.timesteps, st.success_rate, st.loss))
                 st.history = st.history[-2000:]
                 if "event" in msg:
                     st.message = str(msg["event"])
@@ -311,6 +311,7 @@ class TrainingManager:
             elif kind == "done":
                 s = msg.get("summary", {})
                 st.timesteps = int(s.get("timesteps", st.timesteps))
+                st.history.append((time.time() - st.started_at, st.timesteps, st.success_rate, st.loss))
                 st.state = "stopped" if s.get("stopped") else "done"
                 st.message = (f"{'stopped' if s.get('stopped') else 'finished'} after {st.timesteps:,} steps "
                               f"in {s.get('wall_s', 0):.0f} s; agent saved as '{st.run}'")

@@ -27,6 +27,8 @@ lists the server made (shipped agents, agents trained or saved under its runs fo
 
 from __future__ import annotations
 
+import contextlib
+import io
 import logging
 import math
 import secrets
@@ -322,20 +324,21 @@ class LabViewer:
         host, port: where to listen (port 0: any free port).
         token_required: visitors watch, operators need the token (``--host`` given).
         token: the operator token (random when None).
-        scene_hz: most scene updates per second sent to browsers.
+        scene_hz: most scene updates per second sent to browsers (the playback makes 20).
         gui_hz: text, depth image and plot updates per second.
         max_vertices: terrain display budget.
     """
 
     def __init__(self, session: LabSession, host: str = "127.0.0.1", port: int = 8080, token_required: bool = False,
-                 token: Optional[str] = None, scene_hz: float = 20.0, gui_hz: float = 4.0,
+                 token: Optional[str] = None, scene_hz: float = 30.0, gui_hz: float = 4.0,
                  max_vertices: int = 250_000) -> None:
         import viser
 
         self.session = session
         self.access = Access(token_required, token)
         self.scene_hz, self.gui_hz = float(scene_hz), float(gui_hz)
-        self.server = viser.ViserServer(host=host, port=port, label="lunar-demo lab", verbose=False)
+        with contextlib.redirect_stdout(io.StringIO()):  # viser's banner shows a URL without the token
+            self.server = viser.ViserServer(host=host, port=port, label="lunar-demo lab", verbose=False)
         self.host = host
         self.port = self.server.get_port()
         self.server.gui.configure_theme(control_width="large", dark_mode=True, show_share_button=False,
@@ -431,14 +434,14 @@ class LabViewer:
         return False
 
     def _loop(self) -> None:
+        """Publish each new frame as it comes (at most ``scene_hz``), panels at ``gui_hz``."""
         s = self.session
         last_seq = -1
-        next_t = time.monotonic()
-        last_gui = last_trail = last_cam = 0.0
+        last_scene = last_gui = last_trail = last_cam = 0.0
         while not self._stop.is_set():
             try:
+                f = s.wait_frame(last_seq, timeout=0.05)
                 now = time.monotonic()
-                f = s.frame
                 if s.versions.map != self.map_version:
                     self._draw_map()
                     last_trail = 0.0
@@ -447,12 +450,12 @@ class LabViewer:
                     self._pending_colour = None
                     with self.server.atomic():
                         self.scene.set_colouring(colour)
-                if f.seq != last_seq:
+                if f.seq != last_seq and now - last_scene >= 1.0 / self.scene_hz:
                     trail = now - last_trail >= 1.0 / self.gui_hz
                     if trail:
                         last_trail = now
                     self._publish_scene(f, trail)
-                    last_seq = f.seq
+                    last_seq, last_scene = f.seq, now
                 if now - last_cam >= 0.1:
                     last_cam = now
                     self._follow_cameras(f.snap)
@@ -461,12 +464,7 @@ class LabViewer:
                     self._publish_gui(f)
             except Exception:  # noqa: BLE001 - the publisher must outlive a bad frame
                 log.exception("publishing failed")
-            next_t += 1.0 / self.scene_hz
-            delay = next_t - time.monotonic()
-            if delay > 0:
-                self._stop.wait(delay)
-            else:
-                next_t = time.monotonic()
+                self._stop.wait(0.2)
 
     def _publish_gui(self, f) -> None:
         s, p = self.session, self.panels

@@ -90,12 +90,25 @@ def test_train_via_cli_and_roundtrip(tmp_path, algo):
 
     full = ALGO_CLASSES[algo].load(out / "checkpoint" / "model.zip", device="cpu")
     env = LunarRoverEnv("scene1", small=True)
-    agent = load_policy(out, env.observation_space, env.action_space)
+    agent = load_policy(out, env.observation_space, env.action_space, greedy=True)
     obs, _ = env.reset(seed=0)
     for _ in range(20):
         a = agent.act(obs)
         assert a == int(full.predict(obs, deterministic=True)[0])
         obs, *_ = env.step(a)
+    # the default for PPO samples its distribution, reproducibly per seed
+    sampler = load_policy(out, env.observation_space, env.action_space)
+    assert sampler.greedy == (algo == "dqn")
+    runs = []
+    for _ in range(2):
+        obs, _ = env.reset(seed=1)
+        sampler.reset(env, seed=1)
+        acts = []
+        for _ in range(15):
+            acts.append(sampler.act(obs))
+            obs, *_ = env.step(acts[-1])
+        runs.append(acts)
+    assert runs[0] == runs[1]
 
 
 def test_training_twice_same_seed_identical(tmp_path):

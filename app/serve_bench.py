@@ -1,0 +1,182 @@
+"""``lunar-demo serve-bench``: the lab's targets measured the way a lecturer meets them.
+
+It starts ``lunar-demo serve`` as a separate process, opens its URL in headless
+Chromium and reports:
+
+* ``first_view_s``: from starting ``serve`` to a canvas that shows the terrain and the
+  rover (non-background pixels over most of the canvas and the rover's magenta beacon
+  on screen) — targets ≤ 10 s for scene2, ≤ 20 s for a 1 km map;
+* ``idle`` and ``training``: rover-pose updates per second that reach the page and
+  websocket bytes per second to it (Chromium's own record of received frames), without
+  and then with a PPO run started from the page's Train button — targets ≥ 15
+  updates/s and ≤ 1 MB/s while training;
+* ``rss_mb``: memory of the ``serve`` process (and with its training children) —
+  target ≤ 2 GiB on scene3.
+
+Chromium renders through SwiftShader on a machine without a GPU, which costs a core of
+its own, so the numbers are a pessimistic bound for a laptop with a browser on a GPU.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any, Callable, Optional
+
+
+def _rss_mb(pid: int) -> float:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return 0.0
+
+
+def _descendants(pid: int) -> list[int]:
+    children: dict[int, list[int]] = {}
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, IndexError, ValueError):
+            continue
+        children.setdefault(ppid, []).append(int(d.name))
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        for c in children.get(p, []):
+            out.append(c)
+            todo.append(c)
+    return out
+
+
+def memory(pid: int) -> dict[str, float]:
+    """RSS [MB] of a process, and of it with all its descendants (Linux /proc)."""
+    own = _rss_mb(pid)
+    return {"serve_mb": own, "with_children_mb": own + sum(_rss_mb(c) for c in _descendants(pid))}
+
+
+def run(stage: str = "scene2", dem: Optional[Path] = None, train: bool = True, seconds: float = 20.0,
+        port: int = 8093, log: Callable[[str], None] = print, shots: Optional[Path] = None) -> dict[str, Any]:
+    """Start ``serve``, drive it in Chromium, and return the measurements (see the module docstring)."""
+    from playwright.sync_api import sync_playwright
+
+    from .browser import LabPage, canvas_report, launch, unavailable
+
+    why = unavailable()
+    if why:
+        raise RuntimeError(f"serve-bench needs a browser: {why}")
+    shots = Path(shots or tempfile.mkdtemp(prefix="serve-bench-"))
+    shots.mkdir(parents=True, exist_ok=True)
+    runs = Path(tempfile.mkdtemp(prefix="serve-bench-runs-"))
+    cmd = [sys.executable, "-m", "app.cli", "serve", "--port", str(port), "--runs-dir", str(runs)]
+    cmd += ["--dem", str(dem)] if dem is not None else ["--stage", stage]
+    res: dict[str, Any] = {"stage": stage if dem is None else f"dem:{Path(dem).name}", "command": " ".join(cmd[2:]),
+                           "cores": os.cpu_count(), "browser": "headless Chromium (SwiftShader WebGL)"}
+    with sync_playwright() as pw:
+        browser = launch(pw)  # started first: its own start-up is not the lab's
+        log("serve-bench: starting lunar-demo serve…")
+        t0 = time.monotonic()
+        err = open(shots / "serve.stderr.log", "w")
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, text=True, bufsize=1,
+                                cwd=str(Path(__file__).resolve().parents[1]))
+        try:
+            url = None
+            for line in proc.stdout:  # the printed URL is the "ready" signal
+                m = re.search(r"(http://\S+)", line)
+                if m and ("open " in line or "operator" in line):
+                    url = m.group(1)
+                    break
+            if url is None:
+                raise RuntimeError(f"serve exited ({proc.poll()}) without printing a URL; see {err.name}")
+            res["url_printed_s"] = time.monotonic() - t0
+            page = LabPage(browser, url, traffic=True)
+            report: dict[str, float] = {}
+
+            def visible():
+                nonlocal report
+                report = canvas_report(page.canvas_rgb())
+                return report["non_background"] > 0.3 and report["rover_pixels"] >= 20
+
+            page.wait_for(visible, timeout=90, every=0.25, what="terrain and rover on the canvas")
+            res["first_view_s"] = time.monotonic() - t0
+            res["first_view_canvas"] = report
+            res["screenshots"] = [page.screenshot(str(shots / "first_view.png"))]
+            log(f"serve-bench: first view after {res['first_view_s']:.1f} s")
+            res["rss_mb_idle"] = memory(proc.pid)
+            window = min(10.0, seconds)
+            page.pause(2.0)
+            t = time.monotonic()
+            page.pause(window)
+            res["idle"] = page.traffic.rates(t)
+            log(f"serve-bench: idle {res['idle']['scene_updates_per_s']:.1f} updates/s, "
+                f"{res['idle']['bytes_per_s'] / 1e3:.0f} kB/s")
+            if train:
+                page.tab("Train")
+                page.set_number("Timesteps", 1_000_000)
+                page.click("Train")
+                page.wait_for(lambda: re.search(r"train-\d+-ppo .*: running", page.panel_text()), timeout=180,
+                              what="training to report progress")
+                page.pause(2.0)
+                t = time.monotonic()
+                peak = memory(proc.pid)
+                end = t + seconds
+                while time.monotonic() < end:
+                    page.pause(1.0)
+                    m = memory(proc.pid)
+                    peak = {k: max(peak[k], m[k]) for k in peak}
+                res["training"] = page.traffic.rates(t)
+                txt = page.panel_text()
+                fps = re.search(r"([\d.]+) steps/s · loss", txt)
+                res["training"]["train_steps_per_s"] = float(fps.group(1)) if fps else None
+                res["rss_mb_training_peak"] = peak
+                res["screenshots"].append(page.screenshot(str(shots / "training.png")))
+                log(f"serve-bench: training {res['training']['scene_updates_per_s']:.1f} updates/s, "
+                    f"{res['training']['bytes_per_s'] / 1e3:.0f} kB/s")
+                page.click("Stop")
+                page.wait_for(lambda: re.search(r": (stopped|done)", page.panel_text()), timeout=120,
+                              what="training to stop")
+            res["rss_mb_end"] = memory(proc.pid)
+            res["targets"] = {
+                "first_view_s_max": 20.0 if stage == "scene3" or dem is not None or stage.startswith("test") else 10.0,
+                "scene_updates_per_s_min": 15.0, "bytes_per_s_max": 1e6, "rss_mb_max_scene3": 2048.0,
+            }
+        finally:
+            proc.send_signal(signal.SIGINT)
+            try:
+                proc.wait(30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+            err.close()
+            browser.close()
+    res["runs_dir"] = str(runs)
+    return res
+
+
+def format_report(res: dict[str, Any]) -> str:
+    lines = [f"serve-bench: {res['stage']} on {res['cores']} cores, {res['browser']}",
+             f"  URL printed after      {res['url_printed_s']:.1f} s",
+             f"  first view after       {res['first_view_s']:.1f} s  (target ≤ {res['targets']['first_view_s_max']:g} s)"]
+    for key in ("idle", "training"):
+        if key in res:
+            r = res[key]
+            extra = f", training at {r['train_steps_per_s']:.0f} steps/s" if r.get("train_steps_per_s") else ""
+            lines.append(f"  {key:<9} scene updates {r['scene_updates_per_s']:.1f}/s, websocket "
+                         f"{r['bytes_per_s'] / 1e3:.0f} kB/s per client{extra}")
+    lines.append(f"  memory idle            serve {res['rss_mb_idle']['serve_mb']:.0f} MB "
+                 f"(with children {res['rss_mb_idle']['with_children_mb']:.0f} MB)")
+    if "rss_mb_training_peak" in res:
+        m = res["rss_mb_training_peak"]
+        lines.append(f"  memory training peak   serve {m['serve_mb']:.0f} MB (with training processes "
+                     f"{m['with_children_mb']:.0f} MB)")
+    lines.append("  screenshots: " + ", ".join(res.get("screenshots", [])))
+    return "\n".join(lines)

@@ -1,0 +1,394 @@
+"""The lab server without a browser: a real ViserServer, a real session, real training processes.
+
+- scene code: the rover mesh, quaternions, terrain decimation, handles mutated by a
+  snapshot, the trail in chunks;
+- the session: episodes play, settings apply at the next reset and say so, browser input
+  is validated, the comparison runs;
+- access: a raw websocket client speaking viser's protocol (what a crafted browser would
+  send) cannot change a setting without the operator token, and can with it;
+- training: a crash inside the worker is reported and the server keeps serving, a new
+  run starts after it, a run can be stopped (and a hung one terminated).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import threading
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.scene import SceneView, rover_mesh, wxyz_from_matrix
+from app.session import ASTAR, LabSession
+from app.trainer import TrainingManager
+from agents.store import list_agents, shipped_agents_dir
+from lunar_env.rover import urdf_path
+from lunar_env.terrain import flat
+
+viser = pytest.importorskip("viser")
+
+
+def wait_until(pred, timeout: float = 30.0, every: float = 0.05, what: str = "condition"):
+    t_end = time.monotonic() + timeout
+    while True:
+        v = pred()
+        if v:
+            return v
+        if time.monotonic() > t_end:
+            raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
+        time.sleep(every)
+
+
+@pytest.fixture
+def server():
+    s = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    yield s
+    s.stop()
+
+
+@pytest.fixture
+def session(tmp_path):
+    s = LabSession(stage="scene1", small=True, agent="astar", mode="kinematic", runs_dir=tmp_path / "runs")
+    yield s
+    s.close()
+
+
+# ----------------------------------------------------------------------------- scene
+def test_rover_mesh_has_the_urdf_dimensions():
+    m = rover_mesh(urdf_path())
+    ext = m.bounds[1] - m.bounds[0]
+    assert np.allclose(ext, (0.51, 0.43, 0.25), atol=0.01)  # SPEC "The rover"
+    assert m.visual.face_colors[:, :3].std() > 0  # chassis, deck and wheels keep their colours
+
+
+def test_quaternion_matches_rotation():
+    from viser.transforms import SO3
+
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        q = rng.normal(size=4)
+        r = SO3(q / np.linalg.norm(q)).as_matrix()
+        assert np.allclose(SO3(wxyz_from_matrix(r)).as_matrix(), r, atol=1e-9)
+
+
+def test_one_km_map_is_decimated_for_display(server):
+    hm = flat(1000.0, 0.5)  # 2001 × 2001 cells, what scene3 drives on
+    scene = SceneView(server)
+    scene.set_terrain(hm)
+    info = scene.terrain_info()
+    assert info["cells"] == 2001 * 2001
+    assert info["step"] == 5 and info["vertices"] <= 250_000
+
+
+def test_snapshot_poses_rover_rays_goal_and_trail(server, session):
+    scene = SceneView(server)
+    scene.set_terrain(session.heightmap)
+    snap = session.frame.snap
+    scene.update(snap, d_goal=1.0, episode=1, trail=True)
+    assert np.allclose(scene.rover.position, snap["position"])
+    pts = scene.lidar.points
+    assert pts.shape == (180, 2, 3)
+    assert np.allclose(pts[:, 1], snap["lidar_endpoints"], atol=1e-5)
+    assert np.allclose(scene.goal.position, snap["goal"])
+    # Drive 40 steps: the trail grows in one chunk, then a new episode clears it.
+    session._request_agent(ASTAR, quiet=True)
+    wait_until(lambda: session._loaded, what="A* to load")
+    session._swap_agent()
+    for _ in range(40):
+        session._step()
+    snap = session.env.snapshot()
+    scene.update(snap, d_goal=1.0, episode=1, trail=True)
+    assert len(scene._trail) == 1 and scene._trail_drawn == 40
+    assert scene._trail[0].points.shape == (40, 2, 3)
+    # Hits and misses get different colours.
+    cols = scene.lidar.colors[:, 0]
+    hits = np.asarray(snap["lidar_hits"])
+    if hits.any() and (~hits).any():
+        assert not np.array_equal(cols[hits][0], cols[~hits][0])
+    session._new_episode()
+    scene.update(session.env.snapshot(), d_goal=1.0, episode=2, trail=True)
+    assert scene._trail_drawn == 0 and not scene._trail[0].visible
+
+
+def test_scene_update_is_cheap(server, session):
+    """A pose plus 180 rays a tick must cost far less than the 50 ms between ticks."""
+    scene = SceneView(server)
+    scene.set_terrain(session.heightmap)
+    snap = session.frame.snap
+    t0 = time.perf_counter()
+    for k in range(200):
+        s = dict(snap, position=snap["position"] + [0.01 * k, 0, 0])
+        with server.atomic():
+            scene.update(s, d_goal=1.0, episode=1, trail=k % 5 == 0)
+    per = (time.perf_counter() - t0) / 200
+    assert per < 0.005, f"{1000 * per:.2f} ms per scene update"
+
+
+# ----------------------------------------------------------------------------- session
+def test_session_plays_episode_after_episode(session):
+    session.start()
+    wait_until(lambda: session.history, timeout=60, what="a finished episode")
+    rec = session.history[0]
+    for k in ("success", "return", "path_length_m", "slip_rate_measured", "slip_angle_measured_deg",
+              "max_pitch_deg", "max_roll_deg", "agent", "stage"):
+        assert k in rec
+    assert rec["agent"] == ASTAR
+    seq = session.frame.seq
+    wait_until(lambda: session.frame.seq > seq + 5, what="playback to go on")
+    assert session.frame.snap["lidar_endpoints"].shape == (180, 3)
+
+
+def test_a_setting_applies_at_the_next_reset_and_says_so(session):
+    before = session.env.cfg.reward.alpha_s
+    msg = session.configure("alpha_s", 0.0)
+    assert "next reset" in msg
+    session._tick()  # the playback thread applies the queued change to the env's pending config
+    assert session.env.cfg.reward.alpha_s == before  # the running episode keeps its settings
+    assert session.settings()["alpha_s"] == 0.0
+    session.reset()
+    session._tick()
+    assert session.env.cfg.reward.alpha_s == 0.0
+    assert session.frame.reward["alpha_s"] == 0.0
+
+
+def test_stage_switch_builds_the_new_map(session):
+    hm = session.heightmap
+    v = session.versions.map
+    session.set_stage("scene2")
+    session._tick()
+    assert session.stage == "scene2" and session.heightmap is not hm and session.versions.map == v + 1
+    assert session.env.cfg.name == "scene2-small"
+    assert session.settings()["alpha_s"] == 1.0  # scene2's own α_s (scene1 has 0.5)
+
+
+def test_browser_input_is_validated(session, tmp_path):
+    pending = session.settings()
+    assert "between" in session.configure("alpha_s", 1e9)
+    assert "between" in session.configure("theta_max", float("nan"))
+    assert "one of" in session.configure("mode", "warp")
+    assert "unknown setting" in session.configure("terrain.dem_path", "/etc/passwd")
+    assert session.settings() == pending
+    assert "unknown stage" in session.set_stage("../../etc/passwd")
+    assert "unknown agent" in session.set_agent(str(tmp_path))  # a path is not an agent label
+    assert "unknown agent" in session.set_agent("/etc")
+    assert "a name is" in session.save_agent("../evil")
+    assert "a name is" in session.save_agent("a/b")
+    assert "seed" in session.reset(seed=-1)
+    assert "timesteps" in session.train("ppo", "fast", 10**12)
+    assert "unknown algorithm" in session.train("a2c", "fast", 1000)
+    assert not list(Path(session.runs_dir).glob("train-*"))
+
+
+def test_compare_runs_astar_and_names_missing_agents(session):
+    session.start()
+    session.compare()
+    wait_until(lambda: session.compare_result is not None and session.compare_state == "idle", timeout=60,
+               what="the comparison")
+    res = session.compare_result
+    assert "astar" in res["agents"] and len(res["paths"]["astar"]) > 2
+    shipped = {json.loads((f / "agent.json").read_text())["algo"] for f in list_agents(shipped_agents_dir()).values()}
+    for algo in ("ppo", "dqn"):  # each algorithm either drove or is named as missing
+        assert (algo in res["agents"]) == (algo in shipped) and (algo in res["missing"]) == (algo not in shipped)
+        if algo in res["agents"]:
+            assert len(res["paths"][algo]) >= 2
+    assert res["paper"]["astar"]["path_length_m"] == pytest.approx(691.54)
+
+
+def test_teleop_drives_only_when_told(session):
+    session.start()
+    session.set_agent("keyboard / teleop")
+    wait_until(lambda: session.agent_label == "keyboard / teleop", what="teleop")
+    step = session.frame.snap["step"]
+    time.sleep(0.5)
+    assert session.frame.snap["step"] == step  # stands still
+    assert session.teleop("forward") == "teleop: forward"
+    wait_until(lambda: session.frame.snap["step"] == step + 5, what="5 teleop steps")
+    assert session.action == 2
+
+
+# ----------------------------------------------------------------------------- access
+class RawClient:
+    """Speaks viser's websocket protocol like a browser would (no JS: a crafted client)."""
+
+    def __init__(self, url: str) -> None:
+        import msgspec
+        from websockets.sync.client import connect
+
+        from app.browser import decode_frame
+
+        self._enc = msgspec.msgpack.encode
+        self.ws = connect(url, subprotocols=[f"viser-v{viser.__version__}"], max_size=None)
+        self.msgs: list[dict] = []
+        self._lock = threading.Lock()
+
+        def rx() -> None:
+            try:
+                while True:
+                    m = decode_frame(self.ws.recv())
+                    with self._lock:
+                        self.msgs.extend(m)
+            except Exception:  # noqa: BLE001 - closed
+                pass
+
+        threading.Thread(target=rx, daemon=True).start()
+        self.send({"type": "ViewerCameraMessage", "wxyz": [1, 0, 0, 0], "position": [0, 0, 5], "fov": 1.0,
+                   "near": 0.01, "far": 1000.0, "image_height": 600, "image_width": 800, "look_at": [0, 0, 0],
+                   "up_direction": [0, 0, 1]})
+
+    def send(self, msg: dict) -> None:
+        self.ws.send(self._enc(msg))
+
+    def gui(self, label: str) -> dict:
+        def find():
+            with self._lock:
+                return next((m for m in self.msgs if m.get("type", "").startswith("Gui")
+                             and (m.get("props") or {}).get("label") == label), None)
+
+        return wait_until(find, timeout=20, what=f"GUI element {label!r}")
+
+    def close(self) -> None:
+        self.ws.close()
+
+
+@pytest.fixture
+def guarded_viewer(session):
+    from app.viewer import LabViewer
+
+    v = LabViewer(session, host="127.0.0.1", port=0, token_required=True, token="sesame")
+    session.start()
+    v.start()
+    yield v
+    v.close()
+
+
+def test_visitor_cannot_change_a_setting_operator_can(guarded_viewer, session):
+    v = guarded_viewer
+    alpha = session.settings()["alpha_s"]
+    visitor = RawClient(f"ws://127.0.0.1:{v.port}/")
+    slider = visitor.gui("α_s (Eq. 3 safety weight)")
+    assert slider["props"]["disabled"] is True  # drawn locked
+    # A crafted update from the visitor is refused server-side.
+    visitor.send({"type": "GuiUpdateMessage", "uuid": slider["uuid"], "updates": {"value": 0.0}})
+    time.sleep(1.0)
+    assert session.settings()["alpha_s"] == alpha
+    # A wrong token does not unlock; the operator URL's token does.
+    box = visitor.gui("Operator token")
+    visitor.send({"type": "GuiUpdateMessage", "uuid": box["uuid"], "updates": {"value": "open"}})
+    time.sleep(0.5)
+    visitor.send({"type": "GuiUpdateMessage", "uuid": slider["uuid"], "updates": {"value": 0.0}})
+    time.sleep(1.0)
+    assert session.settings()["alpha_s"] == alpha
+    operator = RawClient(f"ws://127.0.0.1:{v.port}/?token=sesame")
+    s2 = operator.gui("α_s (Eq. 3 safety weight)")
+    assert s2["props"]["disabled"] is False
+    operator.send({"type": "GuiUpdateMessage", "uuid": s2["uuid"], "updates": {"value": 0.25}})
+    wait_until(lambda: session.settings()["alpha_s"] == 0.25, timeout=10, what="the operator's change")
+    # The visitor may unlock with the token typed into the page.
+    visitor.send({"type": "GuiUpdateMessage", "uuid": box["uuid"], "updates": {"value": "sesame"}})
+    time.sleep(0.5)
+    visitor.send({"type": "GuiUpdateMessage", "uuid": slider["uuid"], "updates": {"value": 0.5}})
+    wait_until(lambda: session.settings()["alpha_s"] == 0.5, timeout=10, what="the unlocked visitor's change")
+    visitor.close()
+    operator.close()
+
+
+def test_operator_url_carries_the_token(guarded_viewer):
+    from urllib.parse import parse_qs, urlsplit
+
+    url = guarded_viewer.urls()["operator"]
+    ws = parse_qs(urlsplit(url).query)["websocket"][0]
+    assert parse_qs(urlsplit(ws).query)["token"] == ["sesame"]
+    assert guarded_viewer.urls()["visitor"].endswith(f":{guarded_viewer.port}/")
+
+
+def test_local_server_needs_no_token(session):
+    from app.viewer import LabViewer
+
+    v = LabViewer(session, port=0)
+    try:
+        session.start()
+        v.start()
+        c = RawClient(f"ws://127.0.0.1:{v.port}/")
+        assert c.gui("α_s (Eq. 3 safety weight)")["props"]["disabled"] is False
+        c.close()
+    finally:
+        v.close()
+
+
+def test_publisher_sends_frames_and_panels(guarded_viewer, session):
+    v = guarded_viewer
+    n = v.scene_updates
+    wait_until(lambda: v.scene_updates > n + 10, timeout=10, what="scene updates")
+    wait_until(lambda: "r = r_dis" in v.panels.terms.content, timeout=10, what="the reward-terms panel")
+    assert "episode" in v.panels.header.content
+
+
+# ----------------------------------------------------------------------------- training
+def _hanging_worker(spec, queue, stop_event) -> None:
+    time.sleep(600)  # ignores Stop: the manager must terminate it
+
+
+def _dying_worker(spec, queue, stop_event) -> None:
+    os._exit(3)  # no report at all
+
+
+def test_a_worker_that_dies_is_reported(tmp_path):
+    tr = TrainingManager(tmp_path, worker=_dying_worker)
+    tr.start("ppo", "fast", 1000, ["scene1"])
+    wait_until(lambda: tr.status.state == "error", timeout=60, what="the death to be noticed")
+    assert "exit code 3" in tr.status.error
+
+
+def test_a_hung_worker_is_terminated_on_stop(tmp_path):
+    tr = TrainingManager(tmp_path, worker=_hanging_worker, stop_grace_s=1.0)
+    tr.start("ppo", "fast", 1000, ["scene1"])
+    time.sleep(1.0)
+    assert "stopping" in tr.stop()
+    wait_until(lambda: tr.status.state == "stopped", timeout=30, what="termination")
+    with pytest.raises(ValueError, match="between"):
+        tr.start("ppo", "fast", 1, ["scene1"])
+
+
+@pytest.mark.slow
+def test_training_crash_is_shown_and_a_new_run_trains(guarded_viewer, session):
+    """A spec that raises inside the worker: error string in the session and the panel,
+    the server still serves, then a real tiny run trains, lists its agent and saves it."""
+    v = guarded_viewer
+    tr = session._ensure_trainer()
+    tr.start("ppo", "fast", 256, ["no-such-stage"])
+    wait_until(lambda: tr.status.state == "error", timeout=120, what="the crash report")
+    assert "unknown stage 'no-such-stage'" in tr.status.error
+    wait_until(lambda: "training crashed" in v.panels.train_md.content, timeout=10, what="the crash in the panel")
+    wait_until(lambda: any("crashed" in m[1] for m in session.messages), timeout=10, what="the crash message")
+    with urllib.request.urlopen(f"http://127.0.0.1:{v.port}/", timeout=10) as r:
+        assert r.status == 200
+    seq = session.frame.seq
+    wait_until(lambda: session.frame.seq > seq + 5, what="playback after the crash")
+    # A new run starts and finishes (64 steps, one env).
+    assert "training train-2-ppo" in session.train("ppo", "fast", 64, n_envs=1)
+    wait_until(lambda: tr.status.state in ("done", "error"), timeout=240, what="the tiny run")
+    assert tr.status.state == "done", tr.status.error
+    assert tr.status.timesteps >= 64 and tr.status.history
+    wait_until(lambda: "trained: train-2-ppo" in session.agent_options(), timeout=10, what="the new agent")
+    assert (session.runs_dir / "train-2-ppo" / "live" / "agent.json").is_file()  # hot-load snapshots
+    session.set_agent("trained: train-2-ppo")
+    wait_until(lambda: session.agent_label == "trained: train-2-ppo", timeout=60, what="the policy to drive")
+    assert "saving" in session.save_agent("my-first-ppo")
+    wait_until(lambda: "saved: my-first-ppo" in session.agent_options(), timeout=20, what="the saved agent")
+    assert "already exists" in session.save_agent("my-first-ppo")
+
+
+@pytest.mark.slow
+def test_stop_ends_a_real_run(session):
+    tr = session._ensure_trainer()
+    session.train("ppo", "fast", 200_000, n_envs=1)
+    wait_until(lambda: tr.status.state == "running" and tr.status.timesteps > 0, timeout=180, what="progress")
+    session.stop_training()
+    wait_until(lambda: tr.status.state in ("stopped", "done", "error"), timeout=120, what="the stop")
+    assert tr.status.state == "stopped", tr.status.message
+    assert tr.status.timesteps < 200_000
+    assert (tr.run_folder() / "agent.json").is_file()  # a stopped run still saves its policy
