@@ -133,24 +133,33 @@ class LabPage:
         self.page.get_by_role("tab", name=name, exact=True).click(force=True)
 
     def select(self, label: str, option: str) -> None:
-        self.page.get_by_label(label, exact=True).click(force=True)
+        self.field(label).click(force=True)
         self.page.get_by_role("option", name=option, exact=True).click(force=True)
 
+    def label(self, label: str):
+        return self.page.locator("label").filter(has_text=re.compile("^" + re.escape(label) + "$")).first
+
     def control(self, label: str):
-        """The element a viser label points at (its ``for`` id): an input, or a slider's root."""
-        lab = self.page.locator("label").filter(has_text=re.compile("^" + re.escape(label) + "$")).first
-        return self.page.locator(f'[id="{lab.get_attribute("for")}"]')
+        """The element a viser label's ``for`` names: an input, or a slider's root."""
+        return self.page.locator(f'[id="{self.label(label).get_attribute("for")}"]')
+
+    def field(self, label: str):
+        """The text/number/select/checkbox input in a viser control's row (for a slider: its number box).
+
+        Viser rows are a label and the control side by side; a label's ``for`` does not
+        always name the input (text inputs get generated ids), the row always holds it.
+        """
+        row = self.label(label).locator("xpath=ancestor::div[contains(@class, 'mantine-Flex-root')][1]")
+        return row.locator("input:not([type=hidden])").first
 
     def set_number(self, label: str, value: float) -> None:
-        """Type into a slider's number box (or a number input) and commit with Tab."""
-        target = self.control(label)
-        box = target if target.evaluate("e => e.tagName") == "INPUT" else \
-            target.locator("xpath=following-sibling::*//input").first
+        """Type into a number input (or a slider's number box) and commit with Tab."""
+        box = self.field(label)
         box.fill(str(value))
         box.press("Tab")
 
     def fill(self, label: str, text: str) -> None:
-        box = self.page.get_by_label(label, exact=True)
+        box = self.field(label)
         box.fill(text)
         box.press("Enter")
 
@@ -158,7 +167,7 @@ class LabPage:
         self.page.get_by_role("button", name=name, exact=True).click(force=True)
 
     def is_disabled(self, label: str) -> bool:
-        return bool(self.page.get_by_label(label, exact=True).is_disabled())
+        return bool(self.field(label).is_disabled())
 
     # ---------------------------------------------------------------- canvas
     def canvas_rgb(self) -> np.ndarray:

@@ -188,7 +188,7 @@ def test_train_updates_progress_plot_and_agent_list(operator, artifacts):
     operator.page.get_by_text("finished after").first.scroll_into_view_if_needed()
     shot(operator, artifacts, "04_trained.png")
     operator.tab("Run")
-    operator.page.get_by_label("Agent", exact=True).click(force=True)
+    operator.field("Agent").click(force=True)
     operator.page.get_by_role("option", name="trained: train-1-ppo").wait_for(timeout=30_000)
     operator.page.keyboard.press("Escape")
 
@@ -222,12 +222,12 @@ def test_second_browser_sees_the_same_run(visitor, operator, artifacts):
 def test_visitor_cannot_change_a_setting(visitor, operator, lab, artifacts):
     visitor.tab("Run")
     assert visitor.is_disabled("Stage")
-    visitor.page.get_by_label("Stage", exact=True).click(force=True)
+    visitor.field("Stage").click(force=True)
     visitor.pause(1.5)
     assert visitor.page.get_by_role("option", name="scene3").count() == 0  # no list to pick from
     visitor.tab("Reward")
     assert visitor.control(ALPHA).locator("[role=slider]").get_attribute("aria-disabled") == "true"
-    box = visitor.control(ALPHA).locator("xpath=following-sibling::*//input").first
+    box = visitor.field(ALPHA)
     try:  # whatever the page lets a visitor type, the server refuses it
         box.fill("1.5", timeout=3000)
         box.press("Tab", timeout=3000)
