@@ -2,12 +2,12 @@ spec:
   algo: ppo
   stages:
   - scene1
-  timesteps: 40000
+  timesteps: 90000
   preset: fast
   network: null
   n_envs: null
-  seed: 1
-  out: runs/ppo-scene1-physics
+  seed: 2
+  out: runs/ppo-paper-scene1-physics
   mode: physics
   small: false
   promote_at: 0.9
@@ -17,10 +17,10 @@ spec:
   snapshot_every: 0
   max_buffer_gb: 4.0
   overrides: {}
-  init: runs/ppo-curriculum/after_scene1
-  command: lunar-demo train --algo ppo --stages scene1 --timesteps 40000 --preset
-    fast --seed 1 --out runs/ppo-scene1-physics --mode physics --promote-at 0.9 --window
-    50 --new-map-every 10 --checkpoint-every 20000 --init runs/ppo-curriculum/after_scene1
+  init: ''
+  command: lunar-demo train --algo ppo --stages scene1 --timesteps 90000 --preset
+    fast --seed 2 --out runs/ppo-paper-scene1-physics --mode physics --promote-at
+    0.9 --window 50 --new-map-every 10 --checkpoint-every 20000
   device: auto
   torch_threads: 1
 preset:
@@ -137,8 +137,8 @@ stages:
     mode: kinematic
     max_spawn_slope_deg: 12.0
     new_map_every: 10
-git_revision: 94b7d01-dirty
-command: lunar-demo train --algo ppo --stages scene1 --timesteps 40000 --preset fast
-  --seed 1 --out runs/ppo-scene1-physics --mode physics --promote-at 0.9 --window
-  50 --new-map-every 10 --checkpoint-every 20000 --init runs/ppo-curriculum/after_scene1
+git_revision: 2763aed
+command: lunar-demo train --algo ppo --stages scene1 --timesteps 90000 --preset fast
+  --seed 2 --out runs/ppo-paper-scene1-physics --mode physics --promote-at 0.9 --window
+  50 --new-map-every 10 --checkpoint-every 20000
 python: 3.11.7
