@@ -43,17 +43,36 @@ def launch(playwright):
 
 @dataclass
 class Traffic:
-    """Websocket frames a page received: times, sizes and whether each moved the rover."""
+    """Websocket frames a client received: times, sizes, whether each moved the rover.
+
+    Also when the terrain mesh and the first rover pose arrived (the scene is delivered;
+    what the browser then takes to draw it is its own business).
+    """
 
     t0: float = field(default_factory=time.monotonic)
     frames: list[tuple[float, int, bool]] = field(default_factory=list)
     lock: threading.Lock = field(default_factory=threading.Lock)
+    terrain_at: Optional[float] = None
+    rover_at: Optional[float] = None
+    keep: bool = False  # keep decoded messages (the protocol client looks up GUI elements)
+    messages: list[dict[str, Any]] = field(default_factory=list)
 
     def add(self, payload: Any) -> None:
         data = payload if isinstance(payload, (bytes, bytearray)) else str(payload).encode()
-        rover = _moves_rover(bytes(data))
+        now = time.monotonic()
+        msgs = decode_frame(bytes(data))
+        rover = any(m.get("name") == "/rover" and "Position" in str(m.get("type", "")) for m in msgs)
         with self.lock:
-            self.frames.append((time.monotonic(), len(data), rover))
+            self.frames.append((now, len(data), rover))
+            if self.terrain_at is None and any(str(m.get("name", "")).startswith("/terrain/") for m in msgs):
+                self.terrain_at = now
+            if self.rover_at is None and rover:
+                self.rover_at = now
+            if self.keep:
+                self.messages.extend(m for m in msgs if str(m.get("type", "")).startswith("Gui"))
+
+    def scene_delivered_at(self) -> Optional[float]:
+        return max(self.terrain_at, self.rover_at) if self.terrain_at and self.rover_at else None
 
     def rates(self, since: float, until: Optional[float] = None) -> dict[str, float]:
         """Rover-pose updates per second, frames per second and bytes per second in [since, until]."""
@@ -83,9 +102,66 @@ def decode_frame(data: bytes) -> list[dict[str, Any]]:
     return [m for m in msgs if isinstance(m, dict)]
 
 
-def _moves_rover(data: bytes) -> bool:
-    """Does this frame carry a new pose of the rover?"""
-    return any(m.get("name") == "/rover" and "Position" in str(m.get("type", "")) for m in decode_frame(data))
+class ProtocolClient:
+    """A client that speaks viser's websocket protocol without drawing anything.
+
+    What a browser on a machine with a GPU receives, minus the software-rendering load
+    headless Chromium puts on this machine; ``serve-bench --client websocket``.
+    """
+
+    def __init__(self, url: str, origin: Optional[str] = None) -> None:
+        import msgspec
+        import viser
+        from websockets.sync.client import connect
+
+        self._encode = msgspec.msgpack.encode
+        self.traffic = Traffic(keep=True)
+        self.ws = connect(url, subprotocols=[f"viser-v{viser.__version__}"], max_size=None,
+                          origin=origin or url.replace("ws://", "http://").split("/?")[0].rstrip("/"))
+        self._rx = threading.Thread(target=self._receive, daemon=True)
+        self._rx.start()
+        self.send({"type": "ViewerCameraMessage", "wxyz": [1, 0, 0, 0], "position": [0, 0, 5], "fov": 1.0,
+                   "near": 0.01, "far": 1000.0, "image_height": 800, "image_width": 1280, "look_at": [0, 0, 0],
+                   "up_direction": [0, 0, 1]})
+
+    def _receive(self) -> None:
+        try:
+            while True:
+                self.traffic.add(self.ws.recv())
+        except Exception:  # noqa: BLE001 - closed
+            pass
+
+    def send(self, msg: dict[str, Any]) -> None:
+        self.ws.send(self._encode(msg))
+
+    def gui(self, label: str, timeout: float = 30.0) -> dict[str, Any]:
+        t_end = time.monotonic() + timeout
+        while time.monotonic() < t_end:
+            with self.traffic.lock:
+                for m in reversed(self.traffic.messages):
+                    if str(m.get("type", "")).startswith("Gui") and (m.get("props") or {}).get("label") == label:
+                        return m
+            time.sleep(0.1)
+        raise TimeoutError(f"no GUI element {label!r} arrived")
+
+    def set(self, label: str, value: Any) -> None:
+        self.send({"type": "GuiUpdateMessage", "uuid": self.gui(label)["uuid"], "updates": {"value": value}})
+
+    def click(self, label: str) -> None:
+        self.set(label, True)  # how viser's client reports a button press
+
+    def text_of(self, needle: str) -> str:
+        """The latest markdown content that contains ``needle`` ("" if none)."""
+        with self.traffic.lock:
+            for m in reversed(self.traffic.messages):
+                d = {**(m.get("props") or {}), **(m.get("updates") or {})}
+                c = d.get("_markdown") or d.get("content")  # markdown travels as "_markdown"
+                if isinstance(c, str) and needle in c:
+                    return c
+        return ""
+
+    def close(self) -> None:
+        self.ws.close()
 
 
 class LabPage:
@@ -129,11 +205,24 @@ class LabPage:
     # ---------------------------------------------------------------- controls
     # Clicks are forced: Playwright's actionability checks wait for animation frames, and
     # a SwiftShader page draws about one a second; callers wait for the server's effect.
-    def tab(self, name: str) -> None:
-        self.page.get_by_role("tab", name=name, exact=True).click(force=True)
+    def tab(self, name: str, timeout: float = 60.0) -> None:
+        t_end = time.monotonic() + timeout
+        while True:
+            self.page.get_by_role("tab", name=name, exact=True).click(force=True)
+            try:
+                self.page.get_by_role("tab", name=name, exact=True, selected=True).wait_for(timeout=10_000)
+                return
+            except Exception:  # noqa: BLE001 - a click lost while the page was busy drawing: again
+                if time.monotonic() > t_end:
+                    raise
+
+    def open_dropdown(self, label: str) -> None:
+        box = self.field(label)
+        box.wait_for(state="visible", timeout=30_000)  # e.g. its tab still being drawn
+        box.click(force=True)
 
     def select(self, label: str, option: str) -> None:
-        self.field(label).click(force=True)
+        self.open_dropdown(label)
         self.page.get_by_role("option", name=option, exact=True).click(force=True)
 
     def label(self, label: str):

@@ -399,12 +399,16 @@ def serve_bench(
     train: bool = typer.Option(True, help="Start a training run from the browser and measure while it runs."),
     seconds: float = typer.Option(20.0, min=3.0, help="Measuring window [s] (after training reports progress)."),
     port: int = typer.Option(8093, min=1, max=65535, help="Port for the server under test."),
+    agent: str = typer.Option("auto", help="Agent the server drives with (as for serve)."),
+    client: str = typer.Option("chromium", help="chromium (headless, draws the page) or websocket (protocol only, draws nothing)."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
 ) -> None:
-    """Measure the lab in headless Chromium: first view, scene updates/s and websocket bytes/s per client, memory."""
+    """Measure the lab: first view, scene updates/s and websocket bytes/s per client while training, memory."""
     from app.serve_bench import format_report, run as run_bench
 
-    res = run_bench(stage=stage, dem=dem, train=train, seconds=seconds, port=port, log=_log)
+    if client not in ("chromium", "websocket"):
+        raise UserError(f"unknown client '{client}'; use chromium or websocket")
+    res = run_bench(stage=stage, dem=dem, train=train, seconds=seconds, port=port, agent=agent, client=client, log=_log)
     _emit(res, as_json, format_report(res))
 
 

@@ -106,23 +106,27 @@ class Panels:
         with gui.add_folder("Messages", order=90, expand_by_default=True):
             self.log_md = gui.add_markdown("", order=1)
         self._slip_key: Optional[tuple] = None
-        self._legend_mode = "physics"
+        self._legend_mode: tuple = ("physics", "slope", (0.0, 1.0))
 
     # ------------------------------------------------------------------ live
     @staticmethod
-    def _legends(mode: str) -> str:
+    def _legends(mode: str, colour: str = "slope", zrange: tuple[float, float] = (0.0, 1.0)) -> str:
         note = "" if mode == "physics" else " — kinematic mode measures no slip (switch to physics)"
-        return (legend_html("terrain slope", slope_stops(), 0.0, SLOPE_MAX_DEG, "°")
+        terrain = (legend_html("terrain slope", slope_stops(), 0.0, SLOPE_MAX_DEG, "°") if colour == "slope" else
+                   legend_html("terrain elevation", slope_stops(name="elevation"), round(zrange[0], 1),
+                               round(zrange[1], 1), " m"))
+        return (terrain
                 + legend_html("trail: measured slip ratio", SLIP_STOPS, 0.0, SLIP_MAX, "", note=note)
                 + "<div style='font-size:0.8em'>lidar: <span style='color:rgb(255,70,40)'>■ hit</span> "
-                  "<span style='color:rgb(60,120,220)'>■ no return (20 m)</span> · "
+                  "<span style='color:rgb(70,120,230)'>■ no return (20 m)</span> · "
                   "<span style='color:rgb(40,220,90)'>● goal (radius d_goal)</span> · "
                   "<span style='color:#fff'>— A* path</span> · "
                   "<span style='color:rgb(255,0,255)'>| rover beacon</span></div>")
 
-    def update_header(self, frame, stage_label: str, provenance: str, terrain: dict[str, Any], status: str) -> None:
+    def update_header(self, frame, stage_label: str, provenance: str, terrain: dict[str, Any], status: str,
+                      steps_per_s: float = 0.0) -> None:
         s = frame.snap
-        state = "paused" if frame.paused else "playing"
+        state = "paused" if frame.paused else f"playing at {steps_per_s:.0f} steps/s" if steps_per_s else "playing"
         self.header.content = (
             f"**lunar-demo lab** · {stage_label} · **{_md(frame.agent)}** · episode {frame.episode} (seed {frame.seed}) · "
             f"step {s['step']}/{frame.max_steps} · {s['mode']} · {state}  \n"
@@ -166,10 +170,11 @@ class Panels:
     def update_depth(self, frame) -> None:
         self.depth.image = depth_image(frame.snap["depth_m"])
 
-    def update_legend(self, mode: str) -> None:
-        if mode != self._legend_mode:
-            self._legend_mode = mode
-            self.legend.content = self._legends(mode)
+    def update_legend(self, mode: str, colour: str = "slope", zrange: tuple[float, float] = (0.0, 1.0)) -> None:
+        key = (mode, colour, zrange)
+        if key != self._legend_mode:
+            self._legend_mode = key
+            self.legend.content = self._legends(mode, colour, zrange)
 
     # ------------------------------------------------------------------ reward
     def update_slip_model(self, settings: dict[str, Any]) -> None:
@@ -234,7 +239,7 @@ class Panels:
             lines.append(st.message)
         self.train_md.content = "  \n".join(lines)
         if st.history:
-            h = np.array([(t, n / max(st.total, 1), sr) for t, n, sr, _loss in st.history[-400:]], np.float64)
+            h = np.array([(t, min(n / max(st.total, 1), 1.0), sr) for t, n, sr, _loss in st.history[-400:]], np.float64)
             self.train_plot.data = (h[:, 0], h[:, 1], h[:, 2])
 
     # ------------------------------------------------------------------ compare

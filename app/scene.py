@@ -29,7 +29,7 @@ SLIP_MAX = 0.3
 TRAIL_CHUNK = 256  # segments per trail node
 TRAIL_LIFT_M = 0.06  # draw the trail this far above the ground (not hidden in the surface)
 LIDAR_HIT = (255, 70, 40)
-LIDAR_MISS = (60, 120, 220)
+LIDAR_MISS = (45, 90, 190)
 AGENT_COLOURS = {"ppo": (40, 120, 255), "dqn": (150, 90, 255), "astar": (250, 250, 250)}
 BEACON_RGB = (255, 0, 255)
 
@@ -114,10 +114,10 @@ def ramp(values: np.ndarray, stops=SLIP_STOPS) -> np.ndarray:
     return np.stack([np.interp(v, st[:, 0], st[:, k]) for k in (1, 2, 3)], axis=-1).astype(np.uint8)
 
 
-def slope_stops(n: int = 12) -> tuple:
-    """The terrain's slope ramp (lunar_env.terrain.colormap) as stops, for the legend."""
+def slope_stops(n: int = 12, name: str = "slope") -> tuple:
+    """A terrain ramp of lunar_env.terrain.colormap as (position, r, g, b) stops, for the legend."""
     v = np.linspace(0.0, 1.0, n)
-    return tuple((float(x), *map(int, c[:3])) for x, c in zip(v, colormap(v)))
+    return tuple((float(x), *map(int, c[:3])) for x, c in zip(v, colormap(v, name=name)))
 
 
 def slip_colours(slip: np.ndarray) -> np.ndarray:

@@ -5,7 +5,8 @@ Chromium and reports:
 
 * ``first_view_s``: from starting ``serve`` to a canvas that shows the terrain and the
   rover (non-background pixels over most of the canvas and the rover's magenta beacon
-  on screen) — targets ≤ 10 s for scene2, ≤ 20 s for a 1 km map;
+  on screen) — targets ≤ 10 s for scene2, ≤ 20 s for a 1 km map — and
+  ``scene_delivered_s``, when the terrain mesh and the first rover pose had arrived;
 * ``idle`` and ``training``: rover-pose updates per second that reach the page and
   websocket bytes per second to it (Chromium's own record of received frames), without
   and then with a PPO run started from the page's Train button — targets ≥ 15
@@ -13,8 +14,10 @@ Chromium and reports:
 * ``rss_mb``: memory of the ``serve`` process (and with its training children) —
   target ≤ 2 GiB on scene3.
 
-Chromium renders through SwiftShader on a machine without a GPU, which costs a core of
-its own, so the numbers are a pessimistic bound for a laptop with a browser on a GPU.
+Chromium renders through SwiftShader on a machine without a GPU, which costs most of a
+core of its own, so its numbers are a pessimistic bound for a laptop whose browser draws
+on a GPU. ``--client websocket`` watches with a client that speaks viser's protocol and
+draws nothing: the server's side alone (no first-view time, only scene delivery).
 """
 
 from __future__ import annotations
@@ -66,110 +69,201 @@ def memory(pid: int) -> dict[str, float]:
 
 
 def run(stage: str = "scene2", dem: Optional[Path] = None, train: bool = True, seconds: float = 20.0,
-        port: int = 8093, log: Callable[[str], None] = print, shots: Optional[Path] = None) -> dict[str, Any]:
-    """Start ``serve``, drive it in Chromium, and return the measurements (see the module docstring)."""
-    from playwright.sync_api import sync_playwright
+        port: int = 8093, agent: str = "auto", client: str = "chromium", log: Callable[[str], None] = print,
+        shots: Optional[Path] = None) -> dict[str, Any]:
+    """Start ``serve``, watch it with a client, return the measurements (see the module docstring).
 
-    from .browser import LabPage, canvas_report, launch, unavailable
+    Args:
+        client: "chromium" (headless Chromium drawing the page) or "websocket" (a client
+            speaking viser's protocol without drawing: the server's side alone).
+    """
+    from .browser import unavailable
 
-    why = unavailable()
-    if why:
-        raise RuntimeError(f"serve-bench needs a browser: {why}")
+    if client not in ("chromium", "websocket"):
+        raise ValueError(f"unknown client {client!r}; use chromium or websocket")
+    if client == "chromium" and unavailable():
+        raise RuntimeError(f"serve-bench --client chromium needs a browser: {unavailable()}; "
+                           "or use --client websocket")
     shots = Path(shots or tempfile.mkdtemp(prefix="serve-bench-"))
     shots.mkdir(parents=True, exist_ok=True)
     runs = Path(tempfile.mkdtemp(prefix="serve-bench-runs-"))
-    cmd = [sys.executable, "-m", "app.cli", "serve", "--port", str(port), "--runs-dir", str(runs)]
+    cmd = [sys.executable, "-m", "app.cli", "serve", "--port", str(port), "--runs-dir", str(runs), "--agent", agent]
     cmd += ["--dem", str(dem)] if dem is not None else ["--stage", stage]
-    res: dict[str, Any] = {"stage": stage if dem is None else f"dem:{Path(dem).name}", "command": " ".join(cmd[2:]),
-                           "cores": os.cpu_count(), "browser": "headless Chromium (SwiftShader WebGL)"}
-    with sync_playwright() as pw:
+    res: dict[str, Any] = {
+        "stage": stage if dem is None else f"dem:{Path(dem).name}", "agent": agent,
+        "command": "lunar-demo " + " ".join(cmd[3:]), "cores": os.cpu_count(),
+        "client": "headless Chromium (SwiftShader WebGL)" if client == "chromium" else "websocket (no drawing)",
+        "load_average_at_start": os.getloadavg()[0], "screenshots": [],
+        "targets": {"first_view_s_max": 20.0 if stage == "scene3" or dem is not None or stage.startswith("test")
+                    else 10.0, "scene_updates_per_s_min": 15.0, "bytes_per_s_max": 1e6, "rss_mb_max_scene3": 2048.0},
+    }
+    pw = browser = None
+    if client == "chromium":
+        from playwright.sync_api import sync_playwright
+
+        from .browser import launch
+
+        pw = sync_playwright().start()
         browser = launch(pw)  # started first: its own start-up is not the lab's
-        log("serve-bench: starting lunar-demo serve…")
-        t0 = time.monotonic()
-        err = open(shots / "serve.stderr.log", "w")
-        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, text=True, bufsize=1,
-                                cwd=str(Path(__file__).resolve().parents[1]))
+    log("serve-bench: starting lunar-demo serve…")
+    t0 = time.monotonic()
+    err = open(shots / "serve.stderr.log", "w")
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, text=True, bufsize=1,
+                            cwd=str(Path(__file__).resolve().parents[1]))
+    try:
+        url = None
+        for line in proc.stdout:  # the printed URL is the "ready" signal
+            m = re.search(r"(http://\S+)", line)
+            if m and ("open " in line or "operator" in line):
+                url = m.group(1)
+                break
+        if url is None:
+            raise RuntimeError(f"serve exited ({proc.poll()}) without printing a URL; see {err.name}")
+        res["url_printed_s"] = time.monotonic() - t0
+        if client == "chromium":
+            _measure_chromium(res, browser, url, t0, proc.pid, train, seconds, shots, log)
+        else:
+            _measure_websocket(res, url, t0, proc.pid, train, seconds, log)
+        res["rss_mb_end"] = memory(proc.pid)
+        res["load_average_at_end"] = os.getloadavg()[0]
+    finally:
+        proc.send_signal(signal.SIGINT)
         try:
-            url = None
-            for line in proc.stdout:  # the printed URL is the "ready" signal
-                m = re.search(r"(http://\S+)", line)
-                if m and ("open " in line or "operator" in line):
-                    url = m.group(1)
-                    break
-            if url is None:
-                raise RuntimeError(f"serve exited ({proc.poll()}) without printing a URL; see {err.name}")
-            res["url_printed_s"] = time.monotonic() - t0
-            page = LabPage(browser, url, traffic=True)
-            report: dict[str, float] = {}
-
-            def visible():
-                nonlocal report
-                report = canvas_report(page.canvas_rgb())
-                return report["non_background"] > 0.3 and report["rover_pixels"] >= 20
-
-            page.wait_for(visible, timeout=90, every=0.25, what="terrain and rover on the canvas")
-            res["first_view_s"] = time.monotonic() - t0
-            res["first_view_canvas"] = report
-            res["screenshots"] = [page.screenshot(str(shots / "first_view.png"))]
-            log(f"serve-bench: first view after {res['first_view_s']:.1f} s")
-            res["rss_mb_idle"] = memory(proc.pid)
-            window = min(10.0, seconds)
-            page.pause(2.0)
-            t = time.monotonic()
-            page.pause(window)
-            res["idle"] = page.traffic.rates(t)
-            log(f"serve-bench: idle {res['idle']['scene_updates_per_s']:.1f} updates/s, "
-                f"{res['idle']['bytes_per_s'] / 1e3:.0f} kB/s")
-            if train:
-                page.tab("Train")
-                page.set_number("Timesteps", 1_000_000)
-                page.click("Train")
-                page.wait_for(lambda: re.search(r"train-\d+-ppo .*: running", page.panel_text()), timeout=180,
-                              what="training to report progress")
-                page.pause(2.0)
-                t = time.monotonic()
-                peak = memory(proc.pid)
-                end = t + seconds
-                while time.monotonic() < end:
-                    page.pause(1.0)
-                    m = memory(proc.pid)
-                    peak = {k: max(peak[k], m[k]) for k in peak}
-                res["training"] = page.traffic.rates(t)
-                txt = page.panel_text()
-                fps = re.search(r"([\d.]+) steps/s · loss", txt)
-                res["training"]["train_steps_per_s"] = float(fps.group(1)) if fps else None
-                res["rss_mb_training_peak"] = peak
-                res["screenshots"].append(page.screenshot(str(shots / "training.png")))
-                log(f"serve-bench: training {res['training']['scene_updates_per_s']:.1f} updates/s, "
-                    f"{res['training']['bytes_per_s'] / 1e3:.0f} kB/s")
-                page.click("Stop")
-                page.wait_for(lambda: re.search(r": (stopped|done)", page.panel_text()), timeout=120,
-                              what="training to stop")
-            res["rss_mb_end"] = memory(proc.pid)
-            res["targets"] = {
-                "first_view_s_max": 20.0 if stage == "scene3" or dem is not None or stage.startswith("test") else 10.0,
-                "scene_updates_per_s_min": 15.0, "bytes_per_s_max": 1e6, "rss_mb_max_scene3": 2048.0,
-            }
-        finally:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-            err.close()
+            proc.wait(30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+        err.close()
+        if browser is not None:
             browser.close()
+            pw.stop()
     res["runs_dir"] = str(runs)
     return res
 
 
+def _sample_memory(pid: int, seconds: float, pause: Callable[[float], None]) -> dict[str, float]:
+    peak = memory(pid)
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        pause(1.0)
+        m = memory(pid)
+        peak = {k: max(peak[k], m[k]) for k in peak}
+    return peak
+
+
+def _measure_chromium(res, browser, url, t0, pid, train, seconds, shots, log) -> None:
+    from .browser import LabPage, canvas_report
+
+    page = LabPage(browser, url, traffic=True)
+    report: dict[str, float] = {}
+
+    def visible():
+        nonlocal report
+        report = canvas_report(page.canvas_rgb())
+        return report["non_background"] > 0.3 and report["rover_pixels"] >= 20
+
+    page.wait_for(visible, timeout=90, every=0.25, what="terrain and rover on the canvas")
+    res["first_view_s"] = time.monotonic() - t0
+    delivered = page.traffic.scene_delivered_at()
+    res["scene_delivered_s"] = delivered - t0 if delivered else None
+    res["first_view_canvas"] = report
+    page.dismiss_notifications()
+    res["screenshots"].append(page.screenshot(str(shots / "first_view.png")))
+    log(f"serve-bench: first view after {res['first_view_s']:.1f} s")
+    res["rss_mb_idle"] = memory(pid)
+    page.pause(2.0)
+    t = time.monotonic()
+    page.pause(min(10.0, seconds))
+    res["idle"] = page.traffic.rates(t)
+    res["idle"]["playback_steps_per_s"] = _playback_rate(page.panel_text())
+    log(f"serve-bench: idle {res['idle']['scene_updates_per_s']:.1f} updates/s, "
+        f"{res['idle']['bytes_per_s'] / 1e3:.0f} kB/s")
+    if not train:
+        return
+    page.tab("Train")
+    page.set_number("Timesteps", 1_000_000)
+    page.click("Train")
+    page.wait_for(lambda: re.search(r"train-\d+-ppo .*: running", page.panel_text()), timeout=180,
+                  what="training to report progress")
+    page.pause(2.0)
+    t = time.monotonic()
+    res["rss_mb_training_peak"] = _sample_memory(pid, seconds, page.pause)
+    res["training"] = page.traffic.rates(t)
+    txt = page.panel_text()
+    res["training"]["playback_steps_per_s"] = _playback_rate(txt)
+    fps = re.search(r"([\d.]+) steps/s · loss", txt)
+    res["training"]["train_steps_per_s"] = float(fps.group(1)) if fps else None
+    res["screenshots"].append(page.screenshot(str(shots / "training.png")))
+    log(f"serve-bench: training {res['training']['scene_updates_per_s']:.1f} updates/s, "
+        f"{res['training']['bytes_per_s'] / 1e3:.0f} kB/s")
+    page.click("Stop")
+    page.wait_for(lambda: re.search(r": (stopped|done)", page.panel_text()), timeout=120, what="training to stop")
+
+
+def _measure_websocket(res, url, t0, pid, train, seconds, log) -> None:
+    from .browser import ProtocolClient
+
+    c = ProtocolClient(url.replace("http://", "ws://"))
+    t_end = time.monotonic() + 90
+    while c.traffic.scene_delivered_at() is None:
+        if time.monotonic() > t_end:
+            raise TimeoutError("the scene did not arrive within 90 s")
+        time.sleep(0.05)
+    res["scene_delivered_s"] = c.traffic.scene_delivered_at() - t0
+    res["first_view_s"] = None  # nothing is drawn: see scene_delivered_s
+    log(f"serve-bench: scene delivered after {res['scene_delivered_s']:.1f} s")
+    res["rss_mb_idle"] = memory(pid)
+    time.sleep(2.0)
+    t = time.monotonic()
+    time.sleep(min(10.0, seconds))
+    res["idle"] = c.traffic.rates(t)
+    res["idle"]["playback_steps_per_s"] = _playback_rate(c.text_of("lunar-demo lab"))
+    log(f"serve-bench: idle {res['idle']['scene_updates_per_s']:.1f} updates/s, "
+        f"{res['idle']['bytes_per_s'] / 1e3:.0f} kB/s")
+    if not train:
+        c.close()
+        return
+    c.set("Timesteps", 1_000_000)
+    time.sleep(0.5)
+    c.click("Train")
+    t_end = time.monotonic() + 180
+    while not re.search(r"train-\d+-ppo\*\* .*: \*\*running", c.text_of("steps/s · loss")):
+        if time.monotonic() > t_end:
+            raise TimeoutError("training did not report progress within 180 s")
+        time.sleep(0.2)
+    time.sleep(2.0)
+    t = time.monotonic()
+    res["rss_mb_training_peak"] = _sample_memory(pid, seconds, time.sleep)
+    res["training"] = c.traffic.rates(t)
+    res["training"]["playback_steps_per_s"] = _playback_rate(c.text_of("lunar-demo lab"))
+    fps = re.search(r"([\d.]+) steps/s · loss", c.text_of("steps/s · loss"))
+    res["training"]["train_steps_per_s"] = float(fps.group(1)) if fps else None
+    log(f"serve-bench: training {res['training']['scene_updates_per_s']:.1f} updates/s, "
+        f"{res['training']['bytes_per_s'] / 1e3:.0f} kB/s")
+    c.click("Stop")
+    c.close()
+
+
+def _playback_rate(text: str) -> Optional[float]:
+    m = re.search(r"playing at (\d+) steps/s", text)
+    return float(m.group(1)) if m else None
+
+
 def format_report(res: dict[str, Any]) -> str:
-    lines = [f"serve-bench: {res['stage']} on {res['cores']} cores, {res['browser']}",
-             f"  URL printed after      {res['url_printed_s']:.1f} s",
-             f"  first view after       {res['first_view_s']:.1f} s  (target ≤ {res['targets']['first_view_s_max']:g} s)"]
+    lines = [f"serve-bench: {res['stage']}, agent {res['agent']}, on {res['cores']} cores (load average "
+             f"{res['load_average_at_start']:.1f} → {res.get('load_average_at_end', float('nan')):.1f}), "
+             f"client: {res['client']}",
+             f"  URL printed after      {res['url_printed_s']:.1f} s"]
+    if res.get("scene_delivered_s") is not None:
+        lines.append(f"  scene delivered after  {res['scene_delivered_s']:.1f} s  (terrain mesh and rover pose received)")
+    if res.get("first_view_s") is not None:
+        lines.append(f"  first view after       {res['first_view_s']:.1f} s  (terrain and rover drawn; target ≤ "
+                     f"{res['targets']['first_view_s_max']:g} s)")
     for key in ("idle", "training"):
         if key in res:
             r = res[key]
             extra = f", training at {r['train_steps_per_s']:.0f} steps/s" if r.get("train_steps_per_s") else ""
+            if r.get("playback_steps_per_s"):
+                extra += f", playback {r['playback_steps_per_s']:.0f} steps/s"
             lines.append(f"  {key:<9} scene updates {r['scene_updates_per_s']:.1f}/s, websocket "
                          f"{r['bytes_per_s'] / 1e3:.0f} kB/s per client{extra}")
     lines.append(f"  memory idle            serve {res['rss_mb_idle']['serve_mb']:.0f} MB "

@@ -60,6 +60,7 @@ ASTAR, RANDOM, TELEOP = "A* (planner)", "random", "keyboard / teleop"
 TELEOP_ACTIONS = {"forward": 2, "left": 0, "gentle left": 1, "gentle right": 3, "right": 4, "slow": 7}
 TELEOP_STEPS = 5  # control steps (1 s of rover time) each teleop command drives
 
+_NAMES = {"ppo": "PPO", "dqn": "DQN", "astar": "A*"}
 SAVE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]{0,39}$")
 DEM_STAGE = "loaded DEM"
 
@@ -192,6 +193,7 @@ class LabSession:
         self._loaded: collections.deque[tuple[str, Any]] = collections.deque()
         self._live: Optional[tuple[str, Path, float]] = None  # (label, folder, mtime loaded)
         self._seq = 0
+        self._step_times: collections.deque[float] = collections.deque()
         self._frame_cv = threading.Condition()
         self.seed = int(seed)
         self.next_seed = int(seed)
@@ -407,8 +409,6 @@ class LabSession:
     # ================================================================ agents
     def refresh_agents(self) -> None:
         """Rebuild the agent catalog: built-ins, shipped, trained here, saved here, live."""
-        from agents.store import list_agents, shipped_agents_dir
-
         cat: dict[str, tuple[str, Any]] = {ASTAR: ("astar", None), RANDOM: ("random", None), TELEOP: ("teleop", None)}
         for name, folder in list_agents(shipped_agents_dir()).items():
             cat[f"shipped: {name}"] = ("folder", folder)
@@ -677,7 +677,7 @@ class LabSession:
                         out["missing"][key] = f"no {algo.upper()} agent yet: train one (Train tab, algorithm {algo})"
                         continue
                     agent = load_policy(folder, env.observation_space, env.action_space, name=folder.name)
-                self.say(f"compare: {key.upper()} ({label}) driving…")
+                self.say(f"compare: {_NAMES[key]} ({label}) driving…")
                 rec = run_episode(env, agent, task["seed"], None,
                                   options={"start": task["start"], "goal": task["goal"]}, record_path=True)
                 out["agents"][key] = {"label": label, **aggregate([rec]), "termination": rec["termination"]}
@@ -685,7 +685,7 @@ class LabSession:
                 if key == "astar" and "planned_path" in rec:
                     out["planned"] = rec["planned_path"]
             self.compare_result = out
-            done = ", ".join(f"{k.upper()} {v['termination']}" for k, v in out["agents"].items())
+            done = ", ".join(f"{_NAMES[k]} {v['termination']}" for k, v in out["agents"].items())
             self.say(f"compare done: {done}")
         except Exception as exc:  # noqa: BLE001
             log.exception("compare failed")
@@ -741,12 +741,24 @@ class LabSession:
         if isinstance(self.agent, TeleopAgent):
             n = min(n, self.agent.pending)
         for _ in range(n):
+            self._count_step()
             if self._step():
                 break
         if n:
             if getattr(self.agent, "name", "") == "astar" and getattr(self.agent, "path_xy", None) is not self._astar_src:
                 self._update_astar_path()  # A* replanned
             self._publish()
+
+    def _count_step(self) -> None:
+        """Control steps per second actually played (the header shows it)."""
+        now = time.monotonic()
+        self._step_times.append(now)
+        while self._step_times and now - self._step_times[0] > 5.0:
+            self._step_times.popleft()
+
+    def steps_per_s(self) -> float:
+        t = list(self._step_times)
+        return (len(t) - 1) / (t[-1] - t[0]) if len(t) > 2 and t[-1] > t[0] else 0.0
 
     def _step(self) -> bool:
         """One control step; returns True when the episode ended."""
@@ -764,7 +776,7 @@ class LabSession:
             ok = "reached the goal" if rec["success"] else f"ended: {rec['termination']}"
             self.say(f"episode {self.episode} ({self.agent_label}) {ok} after {rec['steps']} steps, "
                      f"path {rec['path_length_m']:.1f} m, return {rec['return']:.1f}")
-            self._hold = max(1, int(0.75 * self.rate_hz))
+            self._hold = max(1, int(0.5 * self.rate_hz))
             return True
         return False
 
@@ -839,6 +851,25 @@ def drape(hm, xy: np.ndarray, lift: float, spacing: float = 1.0) -> np.ndarray:
     p = np.asarray(pts)
     z = np.asarray(hm.height_at(p[:, 0], p[:, 1])) + lift
     return np.column_stack([p, z])
+
+
+def list_agents(root: Path) -> dict[str, Path]:
+    """Saved agents directly under ``root`` (name → folder), as ``agents.store.list_agents``.
+
+    Not imported from there: ``agents.store`` imports torch, 2-7 s on a 2-core laptop,
+    which would sit between ``lunar-demo serve`` and the first view. Torch loads later,
+    on the loader thread, when a policy is picked.
+    """
+    root = Path(root)
+    if not root.is_dir():
+        return {}
+    return {m.parent.name: m.parent for m in sorted(root.glob("*/agent.json"))}
+
+
+def shipped_agents_dir() -> Path:
+    from importlib import resources
+
+    return Path(str(resources.files("assets").joinpath("agents")))
 
 
 def _mtime(folder: Optional[Path]) -> float:

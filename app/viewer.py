@@ -12,7 +12,8 @@ Three threads, one direction of data:
   process (:mod:`app.trainer`).
 
 Access. Bound to 127.0.0.1 (the default) every browser is the operator: only this
-machine can connect, and whoever can reach it can run ``lunar-demo`` anyway. With
+machine can connect, and whoever can reach it can run ``lunar-demo`` anyway (a page
+from another origin — any website open in the same browser — is only a visitor). With
 ``--host`` (a classroom: ``--host 0.0.0.0``) visitors watch; only a browser that
 presents the operator token printed at start may change settings, train or save. The
 printed operator URL carries the token in the ``websocket`` query parameter that
@@ -31,6 +32,7 @@ import contextlib
 import io
 import logging
 import math
+import os
 import secrets
 import signal
 import socket
@@ -63,9 +65,14 @@ class Access:
     def check(self, text: Optional[str]) -> bool:
         return bool(text) and secrets.compare_digest(str(text).strip(), self.token)
 
-    def admit(self, client_id: int, presented: Optional[str]) -> bool:
-        """Register a browser; returns whether it is an operator."""
-        ok = not self.required or self.check(presented)
+    def admit(self, client_id: int, presented: Optional[str], same_origin: bool = True) -> bool:
+        """Register a browser; returns whether it is an operator.
+
+        Without a token requirement only pages served by this lab count: any other web
+        page open in the lecturer's browser could otherwise script a websocket to
+        127.0.0.1 and drive the lab.
+        """
+        ok = self.check(presented) if self.required else same_origin
         with self._lock:
             if ok:
                 self._operators.add(client_id)
@@ -88,19 +95,33 @@ class Access:
             return client_id in self._operators
 
 
+def _ws_request(server, client):
+    """The websocket handshake request of a browser (viser keeps it on its connection object;
+    not a public API: without it the token field still works and origins are not checked)."""
+    conns = getattr(getattr(server, "_websock_server", None), "_live_connections", None) or {}
+    return getattr(conns.get(client.client_id), "request", None)
+
+
 def presented_token(server, client) -> Optional[str]:
     """The ``token`` query parameter of a browser's websocket request, if any.
 
     Viser's client opens its websocket at the URL in its page's ``websocket`` query
-    parameter; the operator URL puts ``?token=…`` there. Viser keeps the request on its
-    connection object (not a public API: without it the token field still works).
+    parameter; the operator URL puts ``?token=…`` there.
     """
-    conns = getattr(getattr(server, "_websock_server", None), "_live_connections", None) or {}
-    conn = conns.get(client.client_id)
-    path = getattr(getattr(conn, "request", None), "path", None)
+    path = getattr(_ws_request(server, client), "path", None)
     if not path:
         return None
     return (parse_qs(urlsplit(path).query).get("token") or [None])[0]
+
+
+def same_origin(server, client) -> bool:
+    """Was the websocket opened by a page of this server (or by a non-browser client)?"""
+    req = _ws_request(server, client)
+    headers = getattr(req, "headers", None)
+    if headers is None:
+        return True
+    origin = headers.get("Origin")
+    return origin is None or urlsplit(origin).netloc == headers.get("Host")
 
 
 def operator_url(host: str, port: int, token: str) -> str:
@@ -117,9 +138,11 @@ class ClientControls:
         self.client = client
         self.operator = operator
         s = viewer.session
-        gui = client.gui
+        gui = _Recorder(client.gui)
+        self.gui = gui
         p = viewer.panels
-        self.locked: list[Any] = []  # operator-only handles
+        self.locked: list[Any] = []  # operator-only handles (drawn disabled for a visitor)
+        self._refused_at = -1e9
         self.follow_yaw: Optional[float] = None
         off = not operator
 
@@ -191,12 +214,17 @@ class ClientControls:
                                                        disabled=off, order=3))
             self.train_stages = self._lock(gui.add_dropdown("Train on", ("current", "curriculum"), disabled=off, order=4,
                                                             hint="current: this stage; curriculum: scene1 → scene3"))
+            # On a 2-core laptop one env in the trainer's own process trains about as fast
+            # as two worker processes (the gradient updates dominate) and needs ~0.7 GB less.
+            self.n_envs = self._lock(gui.add_number("Parallel envs", 1 if (os.cpu_count() or 1) <= 2 else 2, min=1,
+                                                    max=16, step=1, disabled=off, order=4.5,
+                                                    hint="Envs stepping in parallel (worker processes when > 1)"))
             self.drive_live = self._lock(gui.add_checkbox("Rover drives the latest policy while training",
                                                           s.drive_live, disabled=off, order=5))
             self._wire(self.drive_live, lambda v: setattr(s, "drive_live", bool(v)) or "")
             self.train = self._lock(gui.add_button("Train", disabled=off, order=6, color="green"))
             self._wire(self.train, lambda: s.train(self.algo.value, self.preset.value, int(self.timesteps.value),
-                                                   self.train_stages.value), click=True)
+                                                   self.train_stages.value, n_envs=int(self.n_envs.value)), click=True)
             self.stop = self._lock(gui.add_button("Stop", disabled=off, order=7, color="red"))
             self._wire(self.stop, s.stop_training, click=True)
             self.save_name = self._lock(gui.add_text("Save as", "", disabled=off, order=8,
@@ -206,15 +234,14 @@ class ClientControls:
         with p.tabs["Compare"]:
             self.compare = self._lock(gui.add_button("Compare PPO, DQN and A*", disabled=off, order=1))
             self._wire(self.compare, s.compare, click=True)
-            self.clear = gui.add_button("Hide comparison paths", order=2)
-            self.clear.on_click(lambda e: viewer.hide_compare())
+            self.clear = self._lock(gui.add_button("Hide comparison paths", disabled=off, order=2))
+            self._wire(self.clear, viewer.hide_compare, click=True)
         self.synced = (-1, -1, "")
 
     # ---------------------------------------------------------------- helpers
     def _slider(self, label, lo, hi, step, value, order):
         value = float(min(max(value, lo), hi))
-        return self._lock(self.client.gui.add_slider(label, lo, hi, step, value, disabled=not self.operator,
-                                                     order=order))
+        return self._lock(self.gui.add_slider(label, lo, hi, step, value, disabled=not self.operator, order=order))
 
     def _lock(self, handle):
         self.locked.append(handle)
@@ -236,7 +263,10 @@ class ClientControls:
             if event.client_id is None:
                 return  # our own value sync, not a browser
             if not viewer.access.is_operator(event.client_id):
-                log.warning("refused a change from watch-only browser %s", event.client_id)
+                now = time.monotonic()
+                if now - self._refused_at > 10.0:  # one line per browser per 10 s, not a flood
+                    self._refused_at = now
+                    log.warning("refused a change from watch-only browser %s", event.client_id)
                 if event.client is not None:
                     event.client.add_notification("Watch only", "This browser cannot change the lab: it has no "
                                                   "operator token.", auto_close_seconds=4, color="red")
@@ -256,8 +286,7 @@ class ClientControls:
         s = self.viewer.session
         keys = {"W": "forward", "A": "left", "Q": "gentle left", "E": "gentle right", "D": "right", "S": "slow"}
         for key, cmd in keys.items():
-            h = self.client.gui.add_command(f"Teleop: {cmd}", description="drive 1 s (agent: keyboard / teleop)",
-                                            hotkey=key)
+            h = self.gui.add_command(f"Teleop: {cmd}", description="drive 1 s (agent: keyboard / teleop)", hotkey=key)
 
             def trigger(event, cmd=cmd) -> None:
                 if self.viewer.access.is_operator(getattr(event, "client_id", self.client.client_id)):
@@ -277,19 +306,15 @@ class ClientControls:
             return
         if self.viewer.access.check(self.token_box.value):
             self.viewer.access.grant(self.client.client_id)
-            self.unlock()
+            self.viewer.rebuild_controls(self.client)
             self.client.add_notification("Unlocked", "This browser is now an operator.", auto_close_seconds=4)
         elif self.token_box.value:
             self.client.add_notification("Wrong token", "That is not the operator token.", auto_close_seconds=4,
                                          color="red")
 
-    def unlock(self) -> None:
-        self.operator = True
-        for h in self.locked:
-            h.disabled = False
-        self.token_box.visible = False
-        self.access_md.content = self._access_text()
-        self._add_hotkeys()
+    def remove(self) -> None:
+        """Take this browser's controls off its page (before making an operator's set)."""
+        self.gui.remove_all()
 
     def sync(self, force: bool = False) -> None:
         """Show the session's settings, stage and agent (after a change from any browser)."""
@@ -376,12 +401,22 @@ class LabViewer:
 
     # ------------------------------------------------------------------ clients
     def _on_connect(self, client) -> None:
-        op = self.access.admit(client.client_id, presented_token(self.server, client))
+        op = self.access.admit(client.client_id, presented_token(self.server, client), same_origin(self.server, client))
         log.info("browser %s connected (%s)", client.client_id, "operator" if op else "watching")
         cam = self._chase_pose(self.session.frame.snap, None)
         client.camera.position, client.camera.look_at = cam[0], cam[1]
         client.camera.up_direction = (0.0, 0.0, 1.0)
         ctl = ClientControls(self, client, op)
+        with self._clients_lock:
+            self.clients[client.client_id] = ctl
+
+    def rebuild_controls(self, client) -> None:
+        """Replace a browser's controls (a visitor who typed the token becomes an operator)."""
+        with self._clients_lock:
+            old = self.clients.pop(client.client_id, None)
+        if old is not None:
+            old.remove()
+        ctl = ClientControls(self, client, self.access.is_operator(client.client_id))
         with self._clients_lock:
             self.clients[client.client_id] = ctl
 
@@ -396,8 +431,9 @@ class LabViewer:
         self._pending_colour = colour
         return f"terrain coloured by {colour}"
 
-    def hide_compare(self) -> None:
+    def hide_compare(self) -> str:
         self._hide_compare = True
+        return "comparison paths hidden"
 
     # ------------------------------------------------------------------ publishing
     def start(self) -> None:
@@ -416,6 +452,7 @@ class LabViewer:
         with self.server.atomic():
             self.scene.set_terrain(s.heightmap)
         self.map_version = s.versions.map
+        self._zrange = (float(s.heightmap.heights.min()), float(s.heightmap.heights.max()))
         f = s.frame
         pos, look = self._chase_pose(f.snap, None, back=14.0, up=7.0)
         self.server.initial_camera.position = pos
@@ -475,10 +512,11 @@ class LabViewer:
             status = f"training {st.run}: {st.timesteps:,}/{st.total:,} steps, {st.fps:.0f} steps/s"
         elif s.messages:
             status = s.messages[-1][1]
-        p.update_header(f, s.stage_label(), s.heightmap.provenance.describe(), self.scene.terrain_info(), status)
+        p.update_header(f, s.stage_label(), s.heightmap.provenance.describe(), self.scene.terrain_info(), status,
+                        s.steps_per_s())
         p.update_terms(f, pending)
         p.update_depth(f)
-        p.update_legend(f.snap["mode"])
+        p.update_legend(f.snap["mode"], self.scene.colour, self._zrange)
         if self._changed("settings", s.versions.settings):
             p.update_slip_model(pending)
         if self._changed("episode", s.versions.episode):
@@ -535,6 +573,34 @@ class LabViewer:
                 pass
 
 
+class _Recorder:
+    """A browser's ``client.gui`` that remembers every element it adds, so they can all be removed."""
+
+    def __init__(self, gui) -> None:
+        self._gui = gui
+        self.handles: list[Any] = []
+
+    def __getattr__(self, name: str):
+        attr = getattr(self._gui, name)
+        if not name.startswith("add_"):
+            return attr
+
+        def add(*args, **kwargs):
+            h = attr(*args, **kwargs)
+            self.handles.append(h)
+            return h
+
+        return add
+
+    def remove_all(self) -> None:
+        for h in reversed(self.handles):
+            try:
+                h.remove()
+            except Exception:  # noqa: BLE001 - already gone with its browser
+                pass
+        self.handles.clear()
+
+
 def _lan_address() -> str:
     """This machine's address on the local network (for the visitors' URL)."""
     try:
@@ -581,7 +647,7 @@ def serve(
     """
     t0 = time.perf_counter()
     runs_dir = Path(runs_dir) if runs_dir is not None else Path("runs") / f"serve-{time.strftime('%Y%m%d-%H%M%S')}"
-    _setup_logging(runs_dir)
+    _setup_logging()
     dem_hm = None
     if dem is not None:
         from lunar_env.dem import read_dem
@@ -592,10 +658,12 @@ def serve(
     if dem_hm is not None:
         dem_hm = _stage_dem(dem_hm, seed)
     session = LabSession(stage=stage, agent=agent, mode=mode, small=small, dem=dem_hm, runs_dir=runs_dir, seed=seed)
+    file_log = _log_to_file(runs_dir)  # only once the input proved good: a typo leaves no empty run folder behind
     try:
         viewer = LabViewer(session, host=host or "127.0.0.1", port=port, token_required=host is not None, token=token)
     except BaseException:
         session.close()
+        logging.getLogger("lunar_demo").removeHandler(file_log)
         raise
     session.start()
     viewer.start()
@@ -631,6 +699,8 @@ def serve(
         out.flush()
         session.close()
         viewer.close()
+        logging.getLogger("lunar_demo").removeHandler(file_log)
+        file_log.close()
 
 
 def _stage_dem(dem, seed: int):
@@ -648,17 +718,24 @@ def _stage_dem(dem, seed: int):
     return dem_to_stage(dem, t, seed, add_detail if t.dem_add_detail else None)
 
 
-def _setup_logging(runs_dir: Path) -> None:
-    """Log to stderr and to ``<runs_dir>/serve.log`` (training crashes keep their traceback there)."""
+_LOG_FORMAT = logging.Formatter("%(asctime)s %(levelname)s %(message)s", "%H:%M:%S")
+
+
+def _setup_logging() -> None:
+    """Log to stderr (once per process)."""
     lg = logging.getLogger("lunar_demo")
     lg.setLevel(logging.INFO)
-    fmt = logging.Formatter("%(asctime)s %(levelname)s %(message)s", "%H:%M:%S")
     if not any(getattr(h, "_lunar_demo", False) for h in lg.handlers):
         h = logging.StreamHandler(sys.stderr)
-        h.setFormatter(fmt)
+        h.setFormatter(_LOG_FORMAT)
         h._lunar_demo = True  # type: ignore[attr-defined]
         lg.addHandler(h)
+
+
+def _log_to_file(runs_dir: Path) -> logging.Handler:
+    """Also log to ``<runs_dir>/serve.log`` (training crashes keep their traceback there)."""
     runs_dir.mkdir(parents=True, exist_ok=True)
     fh = logging.FileHandler(runs_dir / "serve.log")
-    fh.setFormatter(fmt)
-    lg.addHandler(fh)
+    fh.setFormatter(_LOG_FORMAT)
+    logging.getLogger("lunar_demo").addHandler(fh)
+    return fh

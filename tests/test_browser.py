@@ -54,6 +54,7 @@ def artifacts(tmp_path_factory, request):
 
 
 def shot(page: LabPage, folder: Path, name: str) -> str:
+    page.dismiss_notifications()
     p = page.screenshot(str(folder / name))
     SHOTS.append(p)
     return p
@@ -188,7 +189,7 @@ def test_train_updates_progress_plot_and_agent_list(operator, artifacts):
     operator.page.get_by_text("finished after").first.scroll_into_view_if_needed()
     shot(operator, artifacts, "04_trained.png")
     operator.tab("Run")
-    operator.field("Agent").click(force=True)
+    operator.open_dropdown("Agent")
     operator.page.get_by_role("option", name="trained: train-1-ppo").wait_for(timeout=30_000)
     operator.page.keyboard.press("Escape")
 
@@ -202,7 +203,7 @@ def test_stop_ends_training(operator, artifacts):
     operator.click("Stop")
     operator.wait_for(lambda: re.search(r"train-2-ppo .*: stopped", operator.panel_text()), timeout=120,
                       what="the run to stop")
-    operator.page.get_by_text("train-2-ppo").first.scroll_into_view_if_needed()
+    operator.page.get_by_text("train-2-ppo — PPO").first.scroll_into_view_if_needed()
     shot(operator, artifacts, "05_stopped.png")
 
 
@@ -222,7 +223,7 @@ def test_second_browser_sees_the_same_run(visitor, operator, artifacts):
 def test_visitor_cannot_change_a_setting(visitor, operator, lab, artifacts):
     visitor.tab("Run")
     assert visitor.is_disabled("Stage")
-    visitor.field("Stage").click(force=True)
+    visitor.open_dropdown("Stage")
     visitor.pause(1.5)
     assert visitor.page.get_by_role("option", name="scene3").count() == 0  # no list to pick from
     visitor.tab("Reward")

@@ -242,11 +242,13 @@ class RawClient:
     def send(self, msg: dict) -> None:
         self.ws.send(self._enc(msg))
 
-    def gui(self, label: str) -> dict:
+    def gui(self, label: str, disabled: bool | None = None) -> dict:
+        """The latest GUI element with this label (optionally: drawn disabled or not)."""
         def find():
             with self._lock:
-                return next((m for m in self.msgs if m.get("type", "").startswith("Gui")
-                             and (m.get("props") or {}).get("label") == label), None)
+                return next((m for m in reversed(self.msgs) if m.get("type", "").startswith("Gui")
+                             and (m.get("props") or {}).get("label") == label
+                             and (disabled is None or m["props"].get("disabled") is disabled)), None)
 
         return wait_until(find, timeout=20, what=f"GUI element {label!r}")
 
@@ -287,10 +289,10 @@ def test_visitor_cannot_change_a_setting_operator_can(guarded_viewer, session):
     assert s2["props"]["disabled"] is False
     operator.send({"type": "GuiUpdateMessage", "uuid": s2["uuid"], "updates": {"value": 0.25}})
     wait_until(lambda: session.settings()["alpha_s"] == 0.25, timeout=10, what="the operator's change")
-    # The visitor may unlock with the token typed into the page.
+    # The visitor may unlock with the token typed into the page: it gets an operator's controls.
     visitor.send({"type": "GuiUpdateMessage", "uuid": box["uuid"], "updates": {"value": "sesame"}})
-    time.sleep(0.5)
-    visitor.send({"type": "GuiUpdateMessage", "uuid": slider["uuid"], "updates": {"value": 0.5}})
+    unlocked = visitor.gui("α_s (Eq. 3 safety weight)", disabled=False)
+    visitor.send({"type": "GuiUpdateMessage", "uuid": unlocked["uuid"], "updates": {"value": 0.5}})
     wait_until(lambda: session.settings()["alpha_s"] == 0.5, timeout=10, what="the unlocked visitor's change")
     visitor.close()
     operator.close()
@@ -392,3 +394,59 @@ def test_stop_ends_a_real_run(session):
     assert tr.status.state == "stopped", tr.status.message
     assert tr.status.timesteps < 200_000
     assert (tr.run_folder() / "agent.json").is_file()  # a stopped run still saves its policy
+
+
+def test_elevation_colouring_is_a_second_mesh_shown_instead(guarded_viewer):
+    v = guarded_viewer
+    assert set(v.scene._terrain) == {"slope"}
+    v.set_colouring("elevation")
+    wait_until(lambda: "elevation" in v.scene._terrain, timeout=10, what="the elevation mesh")
+    assert v.scene._terrain["elevation"].visible and not v.scene._terrain["slope"].visible
+    wait_until(lambda: "terrain elevation" in v.panels.legend.content, timeout=10, what="the elevation legend")
+    v.set_colouring("slope")
+    wait_until(lambda: v.scene._terrain["slope"].visible, timeout=10, what="slope again")
+
+
+@pytest.mark.skipif(not (Path(__file__).resolve().parents[2] / "shared" / "dem").is_dir(), reason="no ../shared/dem")
+def test_a_loaded_dem_is_a_stage(tmp_path):
+    from app.session import DEM_STAGE
+    from app.viewer import _stage_dem
+    from lunar_env.dem import read_dem
+
+    tif = Path(__file__).resolve().parents[2] / "shared" / "dem" / "Shoemaker_final_adj_5mpp_surf_1k.tif"
+    s = LabSession(stage=DEM_STAGE, agent="astar", mode="kinematic", dem=_stage_dem(read_dem(tif), 0),
+                   runs_dir=tmp_path / "runs")
+    try:
+        assert DEM_STAGE in s.stages
+        assert "real DEM" in s.heightmap.provenance.describe()
+        assert min(s.heightmap.size_m) >= 1000.0 and s.heightmap.cell == 0.5
+        assert s.env.cfg.goal_distance_m == 200.0
+        assert "switching" in s.set_stage("scene1")
+        s._tick()
+        assert "real DEM" not in s.heightmap.provenance.describe()
+    finally:
+        s.close()
+
+
+def test_a_foreign_web_page_is_only_a_visitor_of_a_local_lab(session):
+    """Any website open in the lecturer's browser could script a websocket to 127.0.0.1."""
+    import msgspec
+    from websockets.sync.client import connect
+
+    from app.viewer import LabViewer
+
+    v = LabViewer(session, port=0)
+    try:
+        session.start()
+        v.start()
+        ws = connect(f"ws://127.0.0.1:{v.port}/", subprotocols=[f"viser-v{viser.__version__}"], max_size=None,
+                     origin="http://evil.example")
+        threading.Thread(target=lambda: [ws.recv() for _ in iter(int, 1)], daemon=True).start()
+        ws.send(msgspec.msgpack.encode({"type": "ViewerCameraMessage", "wxyz": [1, 0, 0, 0], "position": [0, 0, 5],
+                                        "fov": 1.0, "near": 0.01, "far": 1000.0, "image_height": 600,
+                                        "image_width": 800, "look_at": [0, 0, 0], "up_direction": [0, 0, 1]}))
+        wait_until(lambda: v.clients, timeout=10, what="the connection")
+        assert not v.access.is_operator(next(iter(v.clients)))
+        ws.close()
+    finally:
+        v.close()
