@@ -436,7 +436,10 @@ class LabSession:
                 stages = info.get("stages") or [info.get("stage")]
                 return (int(self.stage in stages), int(info.get("algo") == "ppo"))
 
-            return max(shipped, key=score) if shipped else ASTAR
+            # A newcomer must see the rover succeed: an agent trained on another stage
+            # (scene1's agents on scene2's craters) would not, so A* drives instead.
+            made_here = [k for k in shipped if score(k)[0]]
+            return max(made_here, key=score) if made_here else ASTAR
         names = {"astar": ASTAR, "random": RANDOM, "teleop": TELEOP, "keyboard": TELEOP}
         if agent in names:
             return names[agent]
