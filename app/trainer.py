@@ -204,6 +204,9 @@ class TrainingManager:
                 state="starting", run=run, algo=fields["algo"], preset=fields["preset"],
                 stages=tuple(fields["stages"]), total=total, started_at=time.time(),
                 message=f"starting {fields['algo']} ({fields['preset']}) for {total:,} steps on {stages}…",
+                # The curve starts at the origin: a run shorter than one progress report
+                # would otherwise have a single point, and a single point draws no line.
+                history=[(0.0, 0, 0.0, None)],
             )
             self.runs_dir.mkdir(parents=True, exist_ok=True)
             self._proc.start()
