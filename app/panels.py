@@ -71,34 +71,31 @@ class Panels:
             self.slip_note = gui.add_markdown("", order=62)
         with self.tabs["Metrics"]:
             self.metrics_note = gui.add_markdown("Plots fill in as episodes end (the rover's own episodes).", order=1)
-            empty = (np.zeros(0), np.zeros(0))
-            self.plots = {
-                "return": gui.add_uplot(empty, (_series("episode", "#aaa"), _series("return", "#6cf")),
-                                        title="Return per episode", scales=_X, height=_PLOT_HEIGHT, order=2),
-                "success": gui.add_uplot(empty, (_series("episode", "#aaa"), _series("success rate", "#3c9")),
-                                         title="Success rate (last 20 episodes)", scales={**_X, "y": {"range": (0, 1)}},
-                                         height=_PLOT_HEIGHT, order=3),
-                "path": gui.add_uplot(empty, (_series("episode", "#aaa"), _series("path length [m]", "#ddd")),
-                                      title="Path length [m]", scales=_X, height=_PLOT_HEIGHT, order=4),
-                "slip": gui.add_uplot(empty + (np.zeros(0),), (_series("episode", "#aaa"), _series("measured", "#ffb000"),
-                                                               _series("model (Eq. 6)", "#a67", dash=(4, 4))),
-                                      title="Mean slip rate", scales=_X, height=_PLOT_HEIGHT, order=5),
-                "angle": gui.add_uplot(empty + (np.zeros(0),), (_series("episode", "#aaa"), _series("measured", "#ff5a5a"),
-                                                                _series("model (Eq. 6)", "#a67", dash=(4, 4))),
-                                       title="Mean slip angle [deg]", scales=_X, height=_PLOT_HEIGHT, order=6),
-                "attitude": gui.add_uplot(empty + (np.zeros(0),), (_series("episode", "#aaa"), _series("max |pitch|", "#c8f"),
-                                                                   _series("max |roll|", "#8cf")),
-                                          title="Max pitch and roll [deg]", scales=_X, height=_PLOT_HEIGHT, order=7),
-            }
+        # Plots with data that comes later are made on their first data: viser's uPlot never
+        # draws a chart that was created with empty arrays, whatever data it gets afterwards.
+        self._plot_specs = {
+            "return": ("Metrics", 2, "Return per episode", (_series("episode", "#aaa"), _series("return", "#6cf")), _X),
+            "success": ("Metrics", 3, "Success rate (last 20 episodes)",
+                        (_series("episode", "#aaa"), _series("success rate", "#3c9")), {**_X, "y": {"range": (0, 1)}}),
+            "path": ("Metrics", 4, "Path length [m]", (_series("episode", "#aaa"), _series("path length [m]", "#ddd")),
+                     _X),
+            "slip": ("Metrics", 5, "Mean slip rate", (_series("episode", "#aaa"), _series("measured", "#ffb000"),
+                                                      _series("model (Eq. 6)", "#a67", dash=(4, 4))), _X),
+            "angle": ("Metrics", 6, "Mean slip angle [deg]", (_series("episode", "#aaa"),
+                                                              _series("measured", "#ff5a5a"),
+                                                              _series("model (Eq. 6)", "#a67", dash=(4, 4))), _X),
+            "attitude": ("Metrics", 7, "Max pitch and roll [deg]", (_series("episode", "#aaa"),
+                                                                    _series("max |pitch|", "#c8f"),
+                                                                    _series("max |roll|", "#8cf")), _X),
+            "train": ("Train", 62, "Training progress", (_series("seconds", "#aaa"), _series("timesteps / budget", "#6cf"),
+                                                         _series("success rate (window)", "#3c9")),
+                      {**_X, "y": {"range": (0, 1)}}),
+        }
+        self.plots: dict[str, Any] = {}
         with self.tabs["Train"]:
             self.train_bar = gui.add_progress_bar(0.0, order=60)
             self.train_md = gui.add_markdown("No training yet. Pick an algorithm, preset and budget, then **Train**.",
                                              order=61)
-            self.train_plot = gui.add_uplot(
-                (np.zeros(0), np.zeros(0), np.zeros(0)),
-                (_series("seconds", "#aaa"), _series("timesteps / budget", "#6cf"),
-                 _series("success rate (window)", "#3c9")),
-                title="Training progress", scales={**_X, "y": {"range": (0, 1)}}, height=_PLOT_HEIGHT, order=62)
         with self.tabs["Compare"]:
             self.compare_md = gui.add_markdown(
                 "**Compare** runs PPO, DQN and A* from this episode's start and goal (one episode each, "
@@ -194,6 +191,23 @@ class Panels:
             f"A = {a:g}, B = {b:g}/°, C = {c:g}°, D = {d:g}/° (paper ref. [7]: 0.07, 0.10, 1.32, 0.16). "
             f"r_safe = −slip·β inside θ_max = {tmax:g}°, φ_max = {pmax:g}° (dashed box), −10 outside.")
 
+    def plot(self, key: str, data: tuple[np.ndarray, ...]) -> None:
+        """Set a chart's data, making the chart the first time it has any."""
+        if len(data[0]) == 0:
+            return
+        h = self.plots.get(key)
+        if h is not None:
+            h.data = data
+            return
+        tab, order, title, series, scales = self._plot_specs[key]
+        with self.tabs[tab]:
+            self.plots[key] = self.server.gui.add_uplot(data, series, title=title, scales=scales,
+                                                        height=_PLOT_HEIGHT, order=order)
+
+    @property
+    def train_plot(self):
+        return self.plots.get("train")
+
     # ------------------------------------------------------------------ metrics
     def update_metrics(self, history: list[dict[str, Any]], last: int = 200) -> None:
         h = history[-last:]
@@ -206,12 +220,12 @@ class Panels:
 
         succ = col("success")
         roll = np.array([succ[max(0, i - 19): i + 1].mean() for i in range(len(succ))])
-        self.plots["return"].data = (ep, col("return"))
-        self.plots["success"].data = (ep, roll)
-        self.plots["path"].data = (ep, col("path_length_m"))
-        self.plots["slip"].data = (ep, col("slip_rate_measured"), col("slip_rate_model"))
-        self.plots["angle"].data = (ep, col("slip_angle_measured_deg"), col("slip_angle_model_deg"))
-        self.plots["attitude"].data = (ep, col("max_pitch_deg"), col("max_roll_deg"))
+        self.plot("return", (ep, col("return")))
+        self.plot("success", (ep, roll))
+        self.plot("path", (ep, col("path_length_m")))
+        self.plot("slip", (ep, col("slip_rate_measured"), col("slip_rate_model")))
+        self.plot("angle", (ep, col("slip_angle_measured_deg"), col("slip_angle_model_deg")))
+        self.plot("attitude", (ep, col("max_pitch_deg"), col("max_roll_deg")))
         ok = int(succ[-20:].sum())
         self.metrics_note.content = (f"{len(history)} episodes so far; last 20: {ok} reached the goal. "
                                      f"Latest: {h[-1]['agent']} on {h[-1]['stage']}, {h[-1]['termination']}.")
@@ -240,7 +254,7 @@ class Panels:
         self.train_md.content = "  \n".join(lines)
         if st.history:
             h = np.array([(t, min(n / max(st.total, 1), 1.0), sr) for t, n, sr, _loss in st.history[-400:]], np.float64)
-            self.train_plot.data = (h[:, 0], h[:, 1], h[:, 2])
+            self.plot("train", (h[:, 0], h[:, 1], h[:, 2]))
 
     # ------------------------------------------------------------------ compare
     def update_compare(self, result: Optional[dict[str, Any]], state: str) -> None:

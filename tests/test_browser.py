@@ -174,8 +174,7 @@ def plot_pixels(page: LabPage, title: str) -> str:
 
 def test_train_updates_progress_plot_and_agent_list(operator, artifacts):
     operator.tab("Train")
-    before = plot_pixels(operator, "Training progress")
-    assert before
+    before = plot_pixels(operator, "Training progress")  # "" until the run reports: the chart comes with data
     operator.set_number("Timesteps", 256)
     operator.click("Train")
     operator.wait_text("train-1-ppo", timeout=60)
@@ -184,8 +183,9 @@ def test_train_updates_progress_plot_and_agent_list(operator, artifacts):
     operator.wait_for(lambda: "finished after" in operator.panel_text(), timeout=240, what="the run to finish")
     m = re.search(r"timesteps ([\d,]+) / 256", operator.panel_text())
     assert m and int(m.group(1).replace(",", "")) >= 256
-    operator.pause(1.0)
-    assert plot_pixels(operator, "Training progress") != before  # the progress plot was drawn
+    # The progress plot was drawn (uPlot draws on an animation frame: a busy page takes a while).
+    operator.wait_for(lambda: plot_pixels(operator, "Training progress") not in ("", before), timeout=30,
+                      what="the progress plot to be drawn")
     operator.page.get_by_text("finished after").first.scroll_into_view_if_needed()
     shot(operator, artifacts, "04_trained.png")
     operator.tab("Run")
