@@ -81,16 +81,24 @@ def resolve_agent_path(spec: str) -> Path:
         return shipped[spec]
     names = ", ".join(sorted(shipped)) or "none shipped yet"
     raise AgentError(f"agent '{spec}' is neither a folder with agent.json nor a shipped agent ({names}); "
-                     "also valid: astar, random")
+                     "also valid: astar, random, astar+NAME (A* waypoints for a trained agent)")
 
 
 def make_agent(spec: str, env, seed: int = 0, greedy: bool | None = None):
-    """An agent from a spec: ``astar``, ``random``, a saved-agent folder or a shipped name."""
+    """An agent from a spec: ``astar``, ``random``, a saved-agent folder or a shipped name,
+    or ``astar+AGENT``: A* waypoints with that agent as the local planner."""
     if spec == "astar":
         return AStarFollower()
     if spec == "random":
         return RandomAgent(seed)
     from .store import load_policy
+
+    if spec.startswith("astar+"):
+        from .hierarchical import WaypointPolicyAgent
+
+        folder = resolve_agent_path(spec[len("astar+"):])
+        inner = load_policy(folder, env.observation_space, env.action_space, name=folder.name, greedy=greedy)
+        return WaypointPolicyAgent(inner, name=f"astar+{folder.name}")
 
     folder = resolve_agent_path(spec)
     return load_policy(folder, env.observation_space, env.action_space, name=folder.name, greedy=greedy)

@@ -64,6 +64,7 @@ class TrainSpec:
     snapshot_every: int = 0  # [steps] also write the live policy to <out>/live/ (0 = never; the viewer uses it)
     max_buffer_gb: float = 4.0  # refuse DQN replay buffers larger than this
     overrides: dict[str, Any] = field(default_factory=dict)  # env settings for every stage
+    hyper: dict[str, Any] = field(default_factory=dict)  # preset field overrides (--hp)
     init: str = ""  # start from this saved agent's weights (fine-tuning, e.g. in physics mode)
     command: str = ""
     device: str = "auto"
@@ -335,7 +336,7 @@ def train(spec: TrainSpec, resume: bool = False, progress: Optional[Callable[[di
     # slowed the learner ~10x here; one thread is the safe default.
     torch.set_num_threads(max(1, int(spec.torch_threads)))
     overrides = {k: v for k, v in (("network", spec.network), ("n_envs", spec.n_envs)) if v is not None}
-    pcfg = preset(spec.algo, spec.preset, **overrides)
+    pcfg = preset(spec.algo, spec.preset, **{**spec.hyper, **overrides})
     out.mkdir(parents=True, exist_ok=True)
     (out / "tb").mkdir(exist_ok=True)
     atomic_write_text(out / "config.yaml", yaml.safe_dump(_resolved_config(spec, pcfg), sort_keys=False))

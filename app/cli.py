@@ -98,6 +98,23 @@ def parse_settings(items: list[str]) -> dict[str, Any]:
     return out
 
 
+def parse_hyper(algo: str, preset_name: str, items: list[str]) -> dict[str, Any]:
+    """``["ent_coef=0.05"]`` → preset field overrides; unknown fields fail with the valid ones."""
+    import yaml
+
+    from agents.algos import preset
+
+    out: dict[str, Any] = {}
+    for item in items:
+        key, eq, value = item.partition("=")
+        if not eq or not key.strip():
+            raise UserError(f"--hp {item!r} must look like name=value, e.g. ent_coef=0.05")
+        out[key.strip()] = yaml.safe_load(value)
+    if out:
+        preset(algo, preset_name, **out)  # ConfigError names the valid fields
+    return out
+
+
 def _check_mode(mode: str) -> None:
     if mode not in ("kinematic", "physics"):
         raise UserError(f"unknown mode '{mode}'; use kinematic or physics")
@@ -227,6 +244,7 @@ def train(
     init: Optional[Path] = typer.Option(None, help="Start from this saved agent's weights (fine-tune)."),
     torch_threads: int = typer.Option(1, min=1, help="Learner's torch threads (1 is fastest on a busy 2-core machine)."),
     set_: list[str] = typer.Option([], "--set", help="Env setting for every stage, e.g. --set depth.enabled=false (repeatable)."),
+    hp: list[str] = typer.Option([], "--hp", help="Preset hyperparameter override, e.g. --hp ent_coef=0.05 (repeatable)."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
 ) -> None:
     """Train PPO or DQN through curriculum stages; checkpoints, TensorBoard, Ctrl-C saves."""
@@ -246,6 +264,7 @@ def train(
             + f" --seed {seed} --out {out} --mode {mode}" + (" --small" if small else "")
             + f" --promote-at {promote_at} --window {window} --new-map-every {new_map_every}"
             + f" --checkpoint-every {checkpoint_every}" + "".join(f" --set {s}" for s in set_)
+            + "".join(f" --hp {h}" for h in hp)
             + (f" --init {init}" if init else "")
         )
         spec = TrainSpec(
@@ -253,6 +272,7 @@ def train(
             seed=seed, out=str(out), mode=mode, small=small, promote_at=promote_at, window=window,
             new_map_every=new_map_every, checkpoint_every=checkpoint_every, command=command,
             overrides=parse_settings(set_), init=str(init) if init else "", torch_threads=torch_threads,
+            hyper=parse_hyper(algo, preset, hp),
         )
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
     from rich.console import Console

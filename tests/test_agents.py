@@ -75,8 +75,10 @@ def test_train_via_cli_and_roundtrip(tmp_path, algo):
     out = tmp_path / algo
     extra = ["--network", "light"] if algo == "dqn" else []
     res = runner.invoke(app, ["train", "--algo", algo, "--stages", "scene1", "--timesteps", "300", "--small",
-                              "--n-envs", "1", "--out", str(out), "--json", *extra])
+                              "--n-envs", "1", "--out", str(out), "--json", "--hp", "gamma=0.98", *extra])
     assert res.exit_code == 0, res.output
+    info = json.loads((out / "agent.json").read_text())
+    assert info["preset"]["gamma"] == 0.98 and "--hp gamma=0.98" in info["command"]
     summary = json.loads(res.stdout[res.stdout.index("{"):])
     assert summary["timesteps"] >= 300 and summary["algo"] == algo
     for f in ("agent.json", "policy.pt", "config.yaml", "episodes.csv", "checkpoint/model.zip", "progress.json"):
@@ -109,6 +111,16 @@ def test_train_via_cli_and_roundtrip(tmp_path, algo):
             obs, *_ = env.step(acts[-1])
         runs.append(acts)
     assert runs[0] == runs[1]
+
+
+def test_bad_hyperparameter_override_is_refused_with_the_valid_names(tmp_path):
+    base = [sys.executable, "-m", "app.cli", "train", "--stages", "scene1", "--small", "--timesteps", "10",
+            "--out", str(tmp_path / "h"), "--hp"]
+    p = subprocess.run(base + ["ent_coeff=0.1"], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert p.returncode == 2 and "ent_coeff" in p.stderr and "ent_coef," in p.stderr and "Traceback" not in p.stderr
+    p = subprocess.run(base + ["ent_coef"], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert p.returncode == 2 and "name=value" in p.stderr
+    assert not (tmp_path / "h").exists()
 
 
 def test_training_twice_same_seed_identical(tmp_path):
