@@ -342,3 +342,13 @@ def test_predict_replans_for_a_new_episode_without_reset():
     obs, _ = env.reset(seed=1, options={"start": (0.0, 0.0, 0.0), "goal": (0.0, 12.0)})
     assert agent.predict(obs, env) == 0  # goal to the left: hardest left turn at 1 m/s
     assert np.allclose(agent.path_xy[-1], (0.0, 12.0))
+
+
+@pytest.mark.slow
+def test_follower_reaches_most_goals_on_the_full_scene2():
+    # scene2 is meant to be passable for a planner that knows the map (its YAML says
+    # how it was calibrated): A* reached 19 of 20 goals there in physics mode.
+    env = LunarRoverEnv("scene2", mode="kinematic")
+    agent = AStarAgent()
+    causes = [run_episode(env, agent, s)["termination"] for s in range(6)]
+    assert causes.count("goal") >= 5, causes
