@@ -109,9 +109,24 @@ def parse_hyper(algo: str, preset_name: str, items: list[str]) -> dict[str, Any]
         key, eq, value = item.partition("=")
         if not eq or not key.strip():
             raise UserError(f"--hp {item!r} must look like name=value, e.g. ent_coef=0.05")
-        out[key.strip()] = yaml.safe_load(value)
-    if out:
-        preset(algo, preset_name, **out)  # ConfigError names the valid fields
+        out[key.strip()] = value.strip()
+    if not out:
+        return out
+    base = preset(algo, preset_name, **{k: None for k in out})  # ConfigError names the valid fields
+    for key, text in out.items():
+        default = getattr(base, key)
+        try:  # the preset field's own type: YAML would read "1e-4" as a string
+            if isinstance(default, bool):
+                value = yaml.safe_load(text)
+                if not isinstance(value, bool):
+                    raise ValueError
+            elif isinstance(default, (int, float)):
+                value = type(default)(float(text)) if isinstance(default, float) else int(text)
+            else:
+                value = text
+        except ValueError:
+            raise UserError(f"--hp {key}={text}: expected {type(default).__name__} (the preset has {default!r})") from None
+        out[key] = value
     return out
 
 

@@ -182,6 +182,12 @@ class EnvConfig:
     gravity: float = 1.62  # [m/s²] lunar surface gravity
     mode: str = "kinematic"  # "kinematic" (Eq. 2) or "physics" (PyBullet contact)
     max_spawn_slope_deg: float = 12.0  # [deg] start and goal must sit on gentler ground
+    # The paper's tasks are reachable (its PPO reached 95 % of them). A start in a crater
+    # or a goal behind its walls is not: start and goal must lie in one 8-connected region
+    # of cells no steeper than this, below the 20° attitude limit with room for the
+    # rover's swing (the env falls back to an unconnected task, flagged in the reset
+    # info, on a map that has none). 0 = no check.
+    connected_task_slope_deg: float = 15.0  # [deg]
     new_map_every: int = 0  # [resets] draw a fresh procedural map every N resets (0 = keep the first)
 
 

@@ -23,6 +23,10 @@ ACTIONS: tuple[tuple[float, float], ...] = tuple(
     (1.0 if k < 5 else 0.5, (1.0, 0.5, 0.0, -0.5, -1.0)[k % 5]) for k in range(10)
 )
 
+#: A procedural map with no gentle ground for a start near its centre is replaced by
+#: the next map seed, up to this many times (``env.map_seed`` is the one used).
+MAP_REDRAWS = 10
+
 #: Seconds of margin: the rover is "out of map" when its centre is this close to the edge.
 EDGE_MARGIN_M = 0.5
 
@@ -61,9 +65,13 @@ class LunarRoverEnv(gym.Env):
     Start uniform in the disc of radius ``start_radius_m`` about the origin, goal at
     ``goal_distance_m`` in a uniform direction, heading towards the goal ±
     ``start_yaw_jitter_deg`` (uniform); both on ground gentler
-    than ``max_spawn_slope_deg`` and ``map_margin_m`` inside the map. ``reset(options=
+    than ``max_spawn_slope_deg`` and ``map_margin_m`` inside the map, and connected by
+    ground gentler than ``connected_task_slope_deg`` (no start inside a crater, no goal
+    walled off; draws are repeated until one fits). ``reset(options=
     {"start": (x, y, yaw), "goal": (x, y)})`` fixes them; ``{"map_seed": s}`` draws a
-    new map.
+    new map. A procedural map with no gentle ground near its centre (the centre in a
+    crater) or no connected task is replaced by the next seed; ``env.map_seed`` says
+    which was used.
 
     ## Episode End
     Terminated on "goal", "collision", "attitude" or "out_of_map"; truncated on
@@ -113,6 +121,8 @@ class LunarRoverEnv(gym.Env):
         self._lidar: Optional[Lidar] = None
         self._depth: Optional[DepthCamera] = None
         self._spawn_slope: Optional[np.ndarray] = None
+        self._regions: Optional[np.ndarray] = None  # connected gentle-ground labels (tasks)
+        self.task_connected = True  # this episode's start and goal are connected (see reset)
         #: Seed of the current procedural map (None for a given map or before the first reset).
         self.map_seed: Optional[int] = None
         self._resets_on_map = 0
@@ -239,6 +249,7 @@ class LunarRoverEnv(gym.Env):
     def _install_map(self, hm: HeightMap) -> None:
         self.hm = hm
         self._spawn_slope = None
+        self._regions = None
         self._lidar = Lidar(self.cfg.lidar, hm)
         self._depth = DepthCamera(self.cfg.depth, hm)
         if self.cfg.mode == "physics":
@@ -271,9 +282,27 @@ class LunarRoverEnv(gym.Env):
         i, j = hm.index_of_xy(x, y)
         return bool(self._spawn_slope[j, i] <= self.cfg.max_spawn_slope_deg)
 
+    def _connected(self, sx: float, sy: float, gx: float, gy: float) -> bool:
+        """Start and goal lie in one region of connected gentle ground (see EnvConfig)."""
+        limit = self.cfg.connected_task_slope_deg
+        if not limit:
+            return True
+        hm = self.hm
+        assert hm is not None and self._spawn_slope is not None  # _spawn_ok ran first
+        if self._regions is None:
+            from scipy.ndimage import label
+
+            self._regions = label(hm.slope_deg() <= limit, structure=np.ones((3, 3), bool))[0]
+        i0, j0 = hm.index_of_xy(sx, sy)
+        i1, j1 = hm.index_of_xy(gx, gy)
+        r = self._regions[j0, i0]
+        return bool(r != 0 and r == self._regions[j1, i1])
+
     def _sample_task(self) -> tuple[np.ndarray, np.ndarray]:
         rng = self.np_random
         cfg = self.cfg
+        jitter = math.radians(cfg.start_yaw_jitter_deg)
+        fallback = None  # the first start/goal on gentle ground, should none be connected
         for _ in range(2000):
             r = cfg.start_radius_m * math.sqrt(rng.uniform())
             a = rng.uniform(-math.pi, math.pi)
@@ -285,10 +314,20 @@ class LunarRoverEnv(gym.Env):
                 gx = sx + cfg.goal_distance_m * math.cos(b)
                 gy = sy + cfg.goal_distance_m * math.sin(b)
                 if self._spawn_ok(gx, gy):
-                    jitter = math.radians(cfg.start_yaw_jitter_deg)
-                    yaw = b + rng.uniform(-jitter, jitter)
-                    yaw = (yaw + math.pi) % (2 * math.pi) - math.pi
-                    return np.array([sx, sy, yaw]), np.array([gx, gy])
+                    if self._connected(sx, sy, gx, gy):
+                        self.task_connected = True
+                        yaw = b + rng.uniform(-jitter, jitter)
+                        yaw = (yaw + math.pi) % (2 * math.pi) - math.pi
+                        return np.array([sx, sy, yaw]), np.array([gx, gy])
+                    if fallback is None:
+                        fallback = (sx, sy, b, gx, gy)
+        if fallback is not None:
+            # No task on this map is connected (a start ringed by crater walls, say): use
+            # the first that is on gentle ground and say so, rather than fail the episode.
+            sx, sy, b, gx, gy = fallback
+            self.task_connected = False
+            yaw = (b + rng.uniform(-jitter, jitter) + math.pi) % (2 * math.pi) - math.pi
+            return np.array([sx, sy, yaw]), np.array([gx, gy])
         raise TerrainError(
             f"could not place a start within {cfg.start_radius_m:g} m of the centre and a goal "
             f"{cfg.goal_distance_m:g} m away on ground gentler than {cfg.max_spawn_slope_deg:g}° "
@@ -301,7 +340,23 @@ class LunarRoverEnv(gym.Env):
         options = dict(options or {})
         self._ensure_map(options)
         self._reset_episode_fields()
-        start, goal = self._sample_task()
+        start = goal = None
+        both_given = "start" in options and "goal" in options
+        for attempt in range(MAP_REDRAWS + 1):
+            redraw = (self._fixed_map is None and attempt < MAP_REDRAWS and not both_given
+                      and self.hm is not None and self.hm.provenance.kind == "procedural")
+            try:
+                start, goal = self._sample_task()
+                if self.task_connected or not redraw:
+                    break
+            except TerrainError:
+                if both_given:
+                    break  # nothing to place
+                if not redraw:
+                    raise
+            # A procedural map whose centre is all steep (in a crater), or walled off from
+            # every goal: take the next seed.
+            self._ensure_map({"map_seed": self.map_seed + 1})
         if "start" in options:
             start = np.asarray(options["start"], np.float64).reshape(3)
         if "goal" in options:
@@ -313,6 +368,7 @@ class LunarRoverEnv(gym.Env):
         self.path = [st.position.copy()]
         self._observe(st, fill=True)
         info = self._info(st, {}, None, self._d_prev)
+        info["task_connected"] = bool(self.task_connected or "start" in options or "goal" in options)
         self.last_info = info
         return self._obs(), info
 

@@ -120,6 +120,12 @@ def test_bad_hyperparameter_override_is_refused_with_the_valid_names(tmp_path):
     assert p.returncode == 2 and "ent_coeff" in p.stderr and "ent_coef," in p.stderr and "Traceback" not in p.stderr
     p = subprocess.run(base + ["ent_coef"], capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert p.returncode == 2 and "name=value" in p.stderr
+    p = subprocess.run(base + ["n_epochs=many"], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert p.returncode == 2 and "expected int" in p.stderr
+    from app.cli import parse_hyper
+
+    assert parse_hyper("ppo", "fast", ["actor_lr=1e-4", "n_steps=512", "separate_networks=true"]) == {
+        "actor_lr": 1e-4, "n_steps": 512, "separate_networks": True}
     assert not (tmp_path / "h").exists()
 
 

@@ -11,7 +11,7 @@ import pytest
 import lunar_env  # noqa: F401  (registers LunarRover-v0)
 from curricula import STAGES
 from lunar_env.env import ACTIONS, LunarRoverEnv
-from lunar_env.terrain import flat
+from lunar_env.terrain import TerrainError, flat
 
 from .conftest import goal_seeker, make_env, plane_map, wall_map
 
@@ -325,3 +325,42 @@ def test_start_heading_faces_goal_within_jitter():
         bearing = math.atan2(env.goal[1] - env.start[1], env.goal[0] - env.start[0])
         err = (env.start[2] - bearing + math.pi) % (2 * math.pi) - math.pi
         assert abs(err) <= math.radians(30.0) + 1e-9
+
+
+def _ring_map(gap: bool):
+    """Flat 60 m map with a 2 m high, 1 m thick ring wall of radius 8 m round the origin."""
+    from lunar_env.terrain import from_function
+
+    def fn(x, y):
+        r = np.hypot(x, y)
+        wall = (r > 8.0) & (r < 9.0)
+        if gap:
+            wall &= ~(np.abs(np.arctan2(y, x)) < 0.4)
+        return np.where(wall, 2.0, 0.0)
+
+    return from_function(60.0, 0.25, fn)
+
+
+def test_tasks_are_connected_by_gentle_ground():
+    # Start inside the ring (start_radius 5 m), goal 15 m away: only a gap makes it reachable.
+    env = make_env(_ring_map(gap=True), goal_distance_m=15.0)
+    for seed in range(5):
+        env.reset(seed=seed)  # inside the ring, goal outside: reachable through the gap
+        assert np.hypot(*env.start[:2]) < 8.0 and np.hypot(*env.goal) > 9.0
+    assert env.reset(seed=0)[1]["task_connected"]
+    walled = make_env(_ring_map(gap=False), goal_distance_m=15.0)
+    _, info = walled.reset(seed=0)  # no connected task exists: one on gentle ground, flagged
+    assert not info["task_connected"] and np.hypot(*walled.goal) > 9.0
+    unchecked = make_env(_ring_map(gap=False), goal_distance_m=15.0, connected_task_slope_deg=0)
+    unchecked.reset(seed=0)
+    assert np.hypot(*unchecked.goal) > 9.0  # placed behind the wall, as asked
+
+
+def test_a_map_with_its_centre_in_a_crater_is_replaced_by_the_next_seed():
+    # scene3's procedural map 5 has no ground under 12° within 5 m of its centre.
+    env = LunarRoverEnv("scene3", mode="kinematic")
+    _, info = env.reset(seed=0, options={"map_seed": 5})
+    assert env.map_seed == 6 and info["task_connected"]
+    fixed = make_env(plane_map(60.0, slope_deg=30.0))  # a given map is never replaced
+    with pytest.raises(TerrainError, match="gentler"):
+        fixed.reset(seed=0)
