@@ -103,7 +103,9 @@ def save_policy(model, folder: Path, algo: str, preset_cfg, meta: dict[str, Any]
     """Write ``policy.pt`` + ``agent.json`` into ``folder`` (weights only: a few MB)."""
     folder = Path(folder)
     buf = io.BytesIO()
-    th.save({k: v.detach().cpu() for k, v in model.policy.state_dict().items()}, buf)
+    # DQN's target network is a lagging copy of its Q-network, needed only to train.
+    state = {k: v.detach().cpu() for k, v in model.policy.state_dict().items() if not k.startswith("q_net_target.")}
+    th.save(state, buf)
     atomic_write_bytes(folder / "policy.pt", buf.getvalue())
     info = {
         "format": "lunar-demo-agent/1",
@@ -193,6 +195,8 @@ def load_policy(folder: Path, observation_space: gym.Space, action_space: gym.Sp
     model = make_model(algo, cfg, _SpacesEnv(observation_space, action_space), seed=0, device="cpu")
     try:
         state = th.load(folder / "policy.pt", map_location="cpu", weights_only=True)
+        if algo == "dqn" and not any(k.startswith("q_net_target.") for k in state):
+            state.update({"q_net_target." + k[len("q_net."):]: v for k, v in state.items() if k.startswith("q_net.")})
         model.policy.load_state_dict(state)
     except FileNotFoundError:
         raise AgentError(f"agent {folder} has no policy.pt; retrain or restore it") from None
