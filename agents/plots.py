@@ -9,6 +9,8 @@ from typing import Any, Optional
 import numpy as np
 
 COLOURS = {"ppo": "#d62728", "dqn": "#1f77b4", "astar": "#2ca02c", "random": "#7f7f7f"}
+#: For other agent names (astar+ppo, a second PPO...): none of the colours above.
+OTHER_COLOURS = ("#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#17becf", "#bcbd22")
 
 
 def _plt():
@@ -21,7 +23,7 @@ def _plt():
 
 
 def _colour(name: str, k: int) -> str:
-    return COLOURS.get(name.split("_")[0].lower(), f"C{k}")
+    return COLOURS.get(name.split("_")[0].lower(), OTHER_COLOURS[k % len(OTHER_COLOURS)])
 
 
 def _save(fig, path: Path) -> Path:
