@@ -21,9 +21,9 @@ EVAL_MAP_SEED_BASE = 2**40  # above every training map seed (those are < 2**31)
 
 #: The paper's figures, for printing beside ours.
 PAPER_TABLE3 = {  # Table 3: PPO per training scene
-    "scene1": {"success_rate": 0.995, "path_length_m": 22.5455, "slip_rate": 0.0122, "slip_angle_deg": 1.1178},
-    "scene2": {"success_rate": 0.951, "path_length_m": 58.1493, "slip_rate": 0.0165, "slip_angle_deg": 1.5815},
-    "scene3": {"success_rate": 0.886, "path_length_m": 231.5628, "slip_rate": 0.0266, "slip_angle_deg": 1.9710},
+    "scene1": {"success_rate": 0.995, "path_length_m": 21.35, "slip_rate": 0.0122, "slip_angle_deg": 1.1178},
+    "scene2": {"success_rate": 0.951, "path_length_m": 53.48, "slip_rate": 0.0165, "slip_angle_deg": 1.5815},
+    "scene3": {"success_rate": 0.886, "path_length_m": 217.32, "slip_rate": 0.0266, "slip_angle_deg": 1.9710},
 }
 PAPER_TABLE5 = {  # Table 5: test scenes, 10 start/goal pairs each, > 500 m apart
     "ppo": {"path_length_m": 845.78, "slip_rate": 0.0276, "slip_angle_deg": 2.0648, "max_pitch_deg": 13.3583, "max_roll_deg": 8.4252},
