@@ -78,8 +78,11 @@ def plot_paths(stage: str, episodes_by_agent: dict[str, list[dict[str, Any]]], o
         ally = np.concatenate([np.asarray(e[episode]["path"][:, 1], float) for e in episodes_by_agent.values()]
                               + [[first["goal"][1], first["start"][1]]])
         pad = 15.0
-        x0, x1 = max(allx.min() - pad, hm.extent[0]), min(allx.max() + pad, hm.extent[1])
-        y0, y1 = max(ally.min() - pad, hm.extent[2]), min(ally.max() + pad, hm.extent[3])
+        # A square view round the paths (a long thin strip leaves the map unreadable).
+        side = max(allx.max() - allx.min(), ally.max() - ally.min()) + 2 * pad
+        cx, cy = 0.5 * (allx.min() + allx.max()), 0.5 * (ally.min() + ally.max())
+        x0, x1 = max(cx - side / 2, hm.extent[0]), min(cx + side / 2, hm.extent[1])
+        y0, y1 = max(cy - side / 2, hm.extent[2]), min(cy + side / 2, hm.extent[3])
         sub = hm.crop(x0, x1, y0, y1)
         step = max(1, int(np.ceil(max(sub.shape) / 800)))
         slope = sub.slope_deg()[::step, ::step]
