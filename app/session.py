@@ -437,8 +437,10 @@ class LabSession:
                 return (int(self.stage in stages), int(info.get("algo") == "ppo"))
 
             # A newcomer must see the rover succeed: an agent trained on another stage
-            # (scene1's agents on scene2's craters) would not, so A* drives instead.
-            made_here = [k for k in shipped if score(k)[0]]
+            # (scene1's agents on scene2's craters) would not, nor one whose shipped
+            # evaluation on this stage fell short, so A* drives instead.
+            made_here = [k for k in shipped if score(k)[0]
+                         and _eval_success(self._agent_catalog[k][1], self.stage) >= INITIAL_AGENT_MIN_SUCCESS]
             return max(made_here, key=score) if made_here else ASTAR
         names = {"astar": ASTAR, "random": RANDOM, "teleop": TELEOP, "keyboard": TELEOP}
         if agent in names:
@@ -880,6 +882,21 @@ def _mtime(folder: Optional[Path]) -> float:
         return (Path(folder) / "agent.json").stat().st_mtime
     except (OSError, TypeError):
         return 0.0
+
+
+#: The lab starts with a shipped agent only if its evaluation on the stage reached this.
+INITIAL_AGENT_MIN_SUCCESS = 0.9
+
+
+def _eval_success(folder: Any, stage: str) -> float:
+    """Best success rate in the agent folder's ``eval_<stage>_*.json`` files (0 if none)."""
+    best = 0.0
+    for f in Path(folder).glob(f"eval_{stage}_*.json"):
+        try:
+            best = max(best, float(json.loads(f.read_text()).get("success_rate", 0.0)))
+        except (OSError, ValueError, TypeError, AttributeError):
+            continue
+    return best
 
 
 def _agent_info(folder: Optional[Path]) -> dict[str, Any]:

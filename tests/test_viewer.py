@@ -450,3 +450,23 @@ def test_a_foreign_web_page_is_only_a_visitor_of_a_local_lab(session):
         ws.close()
     finally:
         v.close()
+
+
+def test_the_lab_starts_with_an_agent_only_where_its_evaluation_succeeded(tmp_path):
+    # scene1's shipped agents were evaluated at >= 99 % there; scene2's shipped PPO
+    # reached 30-51 %, so a newcomer on scene2 watches A* instead.
+    from app.session import ASTAR, INITIAL_AGENT_MIN_SUCCESS, _eval_success
+
+    s1 = LabSession(stage="scene1", small=True, mode="kinematic", runs_dir=tmp_path / "a")
+    s2 = LabSession(stage="scene2", small=True, mode="kinematic", runs_dir=tmp_path / "b")
+    try:
+        label = s1._initial_agent
+        assert label.startswith("shipped: ")
+        assert _eval_success(s1._agent_catalog[label][1], "scene1") >= INITIAL_AGENT_MIN_SUCCESS
+        scene2_agents = [f for f in list_agents(shipped_agents_dir()).values()
+                         if "scene2" in (json.loads((f / "agent.json").read_text()).get("stages") or [])]
+        good = {f"shipped: {f.name}" for f in scene2_agents if _eval_success(f, "scene2") >= INITIAL_AGENT_MIN_SUCCESS}
+        assert s2._initial_agent in good if good else s2._initial_agent == ASTAR
+    finally:
+        for s in (s1, s2):
+            s.close()
