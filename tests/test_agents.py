@@ -230,14 +230,17 @@ def test_ctrl_c_saves_and_exits_cleanly(tmp_path):
          "--n-envs", "2", "--out", str(out)],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
-    deadline = time.time() + 120
+    deadline = time.time() + 300  # generous: CI shares two cores
     while time.time() < deadline:
         csv = out / "episodes.csv"
         if csv.exists() and len(csv.read_text().splitlines()) > 3:
             break
         time.sleep(0.5)
+    else:
+        proc.kill()
+        pytest.fail("training wrote no episodes within 300 s")
     proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=120)
+    _, err = proc.communicate(timeout=300)
     assert proc.returncode == 130, err
     assert "--resume" in err and "Traceback" not in err
     state = json.loads((out / "progress.json").read_text())

@@ -83,7 +83,7 @@ def lab(tmp_path_factory):
     yield Lab(proc, got["operator"], got["visitor"], got["token"], runs)
     proc.send_signal(signal.SIGINT)
     try:
-        assert proc.wait(30) == 0
+        assert proc.wait(120) == 0  # generous: CI shares two cores
     finally:
         if proc.poll() is None:
             proc.kill()

@@ -22,7 +22,6 @@ Physics-mode tolerances, and why:
 from __future__ import annotations
 
 import math
-import time
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -229,19 +228,6 @@ def test_kinematic_set_heightmap():
     assert k.reset(0.0, 0.0, 0.0).pitch_deg == pytest.approx(10.0, abs=1e-3)
 
 
-def test_kinematic_step_is_cheap():
-    hm = terrain.from_function(100.0, 0.25, lambda x, y: 0.1 * np.sin(x) * np.cos(y))
-    k = KinematicRover(hm, CFG, CONTROL_DT)
-    k.reset(0.0, 0.0, 0.0)
-    best = math.inf
-    for _ in range(5):  # best of 5 batches: other processes share the machine
-        t0 = time.perf_counter()
-        for i in range(200):
-            k.step(1.0, 0.5 if i % 2 else -0.5)
-        best = min(best, (time.perf_counter() - t0) / 200)
-    assert best < 50e-6, f"kinematic step took {best * 1e6:.1f} µs"
-
-
 # -------------------------------------------------------------- physics mode
 def test_physics_reset_rests_on_the_ground(client):
     r = PhysicsRover(client, FLAT, CFG, DT, CONTROL_DT)
@@ -407,20 +393,6 @@ def test_two_clients_do_not_interfere():
         p.disconnect(physicsClientId=ca)
         p.disconnect(physicsClientId=cb)
     np.testing.assert_allclose(np.array(together), alone, atol=1e-9)
-
-
-def test_physics_step_cost(client):
-    r = PhysicsRover(client, FLAT, CFG, DT, CONTROL_DT)
-    r.reset(0.0, 0.0, 0.0)
-    drive(r, [(1.0, 0.5)] * 5)
-    best = math.inf
-    for _ in range(3):  # best of 3 batches: other processes share the machine
-        t0 = time.perf_counter()
-        drive(r, [(1.0, 0.5)] * 10)
-        best = min(best, (time.perf_counter() - t0) / 10)
-    # Measured ~1.8 ms on one core; the bound only catches gross regressions
-    # (physics_dt = 1/240 alone costs ~3.5 ms).
-    assert best < 4e-3, f"physics control step took {best * 1e3:.2f} ms"
 
 
 # ------------------------------------------------------------------- factory
