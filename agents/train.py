@@ -364,6 +364,9 @@ def train(spec: TrainSpec, resume: bool = False, progress: Optional[Callable[[di
         t0 = time.perf_counter()
         steps0 = int(model.num_timesteps)
         interrupted = False
+        if threading.current_thread() is threading.main_thread():
+            # Ctrl-C must reach the learner even if something it loaded ignored SIGINT.
+            signal.signal(signal.SIGINT, signal.default_int_handler)
         try:
             model.learn(total_timesteps=spec.timesteps - state.timesteps, callback=cb,
                         reset_num_timesteps=not resume, tb_log_name="run", progress_bar=False)
