@@ -275,12 +275,22 @@ class LunarRoverEnv(gym.Env):
         if not hm.contains(x, y, self.cfg.map_margin_m):
             return False
         if self._spawn_slope is None:
-            from scipy.ndimage import maximum_filter
-
-            w = max(1, int(math.ceil(self.cfg.rover.length_m / hm.cell)))
-            self._spawn_slope = maximum_filter(hm.slope_deg(), size=2 * w + 1, mode="nearest")
+            self._build_task_maps()
         i, j = hm.index_of_xy(x, y)
         return bool(self._spawn_slope[j, i] <= self.cfg.max_spawn_slope_deg)
+
+    def _build_task_maps(self) -> None:
+        """Per map, from one slope array: spawn slope (max over a rover length) and regions."""
+        from scipy.ndimage import label, maximum_filter
+
+        hm = self.hm
+        assert hm is not None
+        slope = hm.slope_deg()
+        w = max(1, int(math.ceil(self.cfg.rover.length_m / hm.cell)))
+        self._spawn_slope = maximum_filter(slope, size=2 * w + 1, mode="nearest")
+        limit = self.cfg.connected_task_slope_deg
+        if limit:
+            self._regions = label(slope <= limit, structure=np.ones((3, 3), bool))[0]
 
     def _connected(self, sx: float, sy: float, gx: float, gy: float) -> bool:
         """Start and goal lie in one region of connected gentle ground (see EnvConfig)."""
@@ -288,11 +298,9 @@ class LunarRoverEnv(gym.Env):
         if not limit:
             return True
         hm = self.hm
-        assert hm is not None and self._spawn_slope is not None  # _spawn_ok ran first
-        if self._regions is None:
-            from scipy.ndimage import label
-
-            self._regions = label(hm.slope_deg() <= limit, structure=np.ones((3, 3), bool))[0]
+        assert hm is not None
+        if self._regions is None:  # the check was switched on after this map's first task
+            self._build_task_maps()
         i0, j0 = hm.index_of_xy(sx, sy)
         i1, j1 = hm.index_of_xy(gx, gy)
         r = self._regions[j0, i0]
