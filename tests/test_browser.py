@@ -152,7 +152,9 @@ def test_alpha_s_changes_the_reward_terms(operator, artifacts):
 
     def applied():
         t = terms(operator)
-        return t if t.get("α_s (Eq. 3)") == "0.00" else None
+        # right after the reset the terms read "—" until the first step's reward
+        r = t.get("r = r_dis + α_s·r_safe", "—").strip("*")
+        return t if t.get("α_s (Eq. 3)") == "0.00" and r != "—" else None
 
     t = operator.wait_for(applied, timeout=30, what="α_s = 0 in the reward terms")
     r = float(t["r = r_dis + α_s·r_safe"].strip("*"))
