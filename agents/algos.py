@@ -41,6 +41,7 @@ class PPOPreset:
     vf_coef: float = 0.5  # [-] value loss weight
     max_grad_norm: float = 0.5  # [-] gradient clipping
     separate_networks: bool = True  # actor and critic have their own extractors (Algorithm 1)
+    heading_gain: float = 1.0  # [-] input gain on the state's heading error (agents/networks.py)
 
 
 @dataclass(frozen=True)
@@ -48,6 +49,7 @@ class DQNPreset:
     """DQN settings (Table 4 for ``paper``)."""
 
     network: str = "paper"
+    heading_gain: float = 1.0  # [-] input gain on the state's heading error (agents/networks.py)
     n_envs: int = 1
     learning_rate: float = 5e-4  # Table 4 l_q
     buffer_size: int = 10_000  # Table 4 M_s (uint8 depth: ≈ 52 kB per transition, 0.5 GB)
@@ -64,15 +66,17 @@ PRESETS: dict[str, dict[str, Any]] = {
     "ppo": {
         "paper": PPOPreset(),
         # Fast: learns scene1 in minutes on 2 CPU cores. Shared learning rate 3e-4 (SB3's
-        # default), wider clip, fewer epochs on bigger batches, a little entropy.
+        # default), wider clip, fewer epochs on bigger batches, a little entropy, and the
+        # heading error amplified 10x at the network input.
         "fast": PPOPreset(
             n_steps=256, batch_size=128, n_epochs=4, clip_range=0.2, actor_lr=3e-4, critic_lr=3e-4,
-            ent_coef=0.01, separate_networks=False,
+            ent_coef=0.01, separate_networks=False, heading_gain=10.0,
         ),
     },
     "dqn": {
         "paper": DQNPreset(),
-        "fast": DQNPreset(learning_starts=500, target_update_interval=500, exploration_fraction=0.3),
+        "fast": DQNPreset(learning_starts=500, target_update_interval=500, exploration_fraction=0.3,
+                          heading_gain=10.0),
     },
 }
 
@@ -138,9 +142,11 @@ class DualLrPPO(PPO):
 def make_model(algo: str, cfg, env, seed: int, tensorboard_log: str | None = None, device: str = "auto"):
     """Build the SB3 model for ``algo`` with preset ``cfg`` on ``env``."""
     extractor, hidden = network(cfg.network)
+    fx_kwargs = dict(heading_gain=float(cfg.heading_gain))
     if algo == "ppo":
         policy_kwargs = dict(
             features_extractor_class=extractor,
+            features_extractor_kwargs=fx_kwargs,
             net_arch=dict(pi=list(hidden), vf=list(hidden)),
             share_features_extractor=not cfg.separate_networks,
             actor_lr_scale=cfg.actor_lr / cfg.critic_lr,
@@ -165,7 +171,8 @@ def make_model(algo: str, cfg, env, seed: int, tensorboard_log: str | None = Non
             verbose=0,
         )
     if algo == "dqn":
-        policy_kwargs = dict(features_extractor_class=extractor, net_arch=list(hidden))
+        policy_kwargs = dict(features_extractor_class=extractor, features_extractor_kwargs=fx_kwargs,
+                             net_arch=list(hidden))
         return DQN(
             "MultiInputPolicy",
             env,

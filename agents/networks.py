@@ -7,6 +7,13 @@ two hidden FC layers (``net_arch``) follow it, then a softmax over the 10 action
 
 ``LightExtractor`` ("light"): lidar + state only, for quick classroom what-ifs. It
 reads the same observation space (the depth stack is ignored), so one env serves both.
+
+``heading_gain`` multiplies the state's heading error (heading error / π) before it is
+merged. At gain 1 (the paper's network as written, and every agent trained before the
+gain existed) a 10° error is 0.055 at the input, and the policy needs weights of order
+20 to steer on it: behaviour cloning of A* on scene1 stayed at the majority action for
+hundreds of updates, while at gain 10 it matched 96 % of the expert's actions in the
+same updates (tests/test_imitation.py). The fast presets use 10.
 """
 
 from __future__ import annotations
@@ -20,6 +27,17 @@ from torch import nn
 def _flat_size(module: nn.Module, shape: tuple[int, ...]) -> int:
     with th.no_grad():
         return int(module(th.zeros((1, *shape))).shape[1])
+
+
+def _state_gain(size: int, heading_gain: float) -> th.Tensor:
+    """Per-component input gain of the state: ``heading_gain`` on the heading error, 1 elsewhere."""
+    if not heading_gain > 0:
+        from lunar_env.config import ConfigError
+
+        raise ConfigError(f"heading_gain must be positive, got {heading_gain}")
+    g = th.ones(size)
+    g[0] = float(heading_gain)
+    return g
 
 
 class DepthCNN(nn.Module):
@@ -70,7 +88,8 @@ class PaperExtractor(BaseFeaturesExtractor):
     SB3 has already scaled the uint8 depth stack to [0, 1] (``normalize_images``).
     """
 
-    def __init__(self, observation_space: gym.spaces.Dict, depth_fc: tuple[int, int] = (256, 128), lidar_fc: int = 128) -> None:
+    def __init__(self, observation_space: gym.spaces.Dict, depth_fc: tuple[int, int] = (256, 128), lidar_fc: int = 128,
+                 heading_gain: float = 1.0) -> None:
         d = observation_space["depth"].shape
         l = observation_space["lidar"].shape
         s = observation_space["state"].shape[0]
@@ -79,23 +98,25 @@ class PaperExtractor(BaseFeaturesExtractor):
         super().__init__(observation_space, features_dim=depth.out_dim + lidar.out_dim + s)
         self.depth = depth
         self.lidar = lidar
+        self.register_buffer("state_gain", _state_gain(s, heading_gain), persistent=False)
 
     def forward(self, obs: dict[str, th.Tensor]) -> th.Tensor:
-        return th.cat([self.depth(obs["depth"]), self.lidar(obs["lidar"]), obs["state"]], dim=1)
+        return th.cat([self.depth(obs["depth"]), self.lidar(obs["lidar"]), obs["state"] * self.state_gain], dim=1)
 
 
 class LightExtractor(BaseFeaturesExtractor):
     """The light variant: lidar CNN ⊕ state (no depth branch)."""
 
-    def __init__(self, observation_space: gym.spaces.Dict, lidar_fc: int = 128) -> None:
+    def __init__(self, observation_space: gym.spaces.Dict, lidar_fc: int = 128, heading_gain: float = 1.0) -> None:
         l = observation_space["lidar"].shape
         s = observation_space["state"].shape[0]
         lidar = LidarCNN(l[0], l[1], lidar_fc)
         super().__init__(observation_space, features_dim=lidar.out_dim + s)
         self.lidar = lidar
+        self.register_buffer("state_gain", _state_gain(s, heading_gain), persistent=False)
 
     def forward(self, obs: dict[str, th.Tensor]) -> th.Tensor:
-        return th.cat([self.lidar(obs["lidar"]), obs["state"]], dim=1)
+        return th.cat([self.lidar(obs["lidar"]), obs["state"] * self.state_gain], dim=1)
 
 
 #: Network name → (extractor class, hidden FC layers after it). Figure 5: 2 hidden layers.

@@ -66,6 +66,9 @@ class TrainSpec:
     overrides: dict[str, Any] = field(default_factory=dict)  # env settings for every stage
     hyper: dict[str, Any] = field(default_factory=dict)  # preset field overrides (--hp)
     init: str = ""  # start from this saved agent's weights (fine-tuning, e.g. in physics mode)
+    bc_episodes: int = 0  # PPO: clone A* from this many demonstrations on the first stage before RL (0 = off)
+    bc_noise: float = 0.2  # DART noise of the demonstrations (agents/imitation.py)
+    bc_epochs: int = 4  # passes over the demonstrations
     command: str = ""
     device: str = "auto"
     torch_threads: int = 1  # intra-op threads of the learner; more only pays on idle cores
@@ -272,10 +275,86 @@ def _init_from(model, spec: TrainSpec, pcfg, vec) -> None:
             f"(preset {info.get('preset_name')}); this run trains {spec.algo} with the {pcfg.network} network "
             f"and preset {spec.preset}: use the same algorithm, network and preset"
         )
+    gain = float(info.get("preset", {}).get("heading_gain", 1.0))
+    if gain != float(pcfg.heading_gain):
+        raise AgentError(
+            f"--init {spec.init} was trained with heading_gain {gain:g}; this run's preset has "
+            f"{float(pcfg.heading_gain):g}: add --hp heading_gain={gain:g} to fine-tune it"
+        )
     src = load_policy(Path(spec.init), vec.observation_space, vec.action_space)
     model.policy.load_state_dict(src.model.policy.state_dict())
     if spec.algo == "dqn":
         model.q_net_target.load_state_dict(model.q_net.state_dict())
+
+
+def _collect_shard(stage: str, mode: str, small: bool, overrides: dict[str, Any], cfg, seed: int,
+                   first: int, count: int) -> dict[str, Any]:
+    """One worker's share of the A* demonstrations (module level, so it pickles)."""
+    if threading.current_thread() is threading.main_thread():
+        try:
+            signal.signal(signal.SIGINT, signal.SIG_IGN)  # the trainer handles Ctrl-C
+        except ValueError:
+            pass
+    import torch
+
+    torch.set_num_threads(1)
+    from lunar_env.env import LunarRoverEnv
+
+    from .imitation import collect_demonstrations
+
+    env = LunarRoverEnv(stage, mode=mode, small=small, overrides=overrides or None)
+    try:
+        return collect_demonstrations(env, cfg, seed, first=first, count=count)
+    finally:
+        env.close()
+
+
+def clone_astar(model, spec: TrainSpec, pcfg, workers: int = 1,
+                report: Optional[Callable[[str], None]] = None) -> dict[str, Any]:
+    """Behaviour-clone A* into ``model``'s policy on the first stage (``--bc-episodes``).
+
+    Demonstrations are collected in ``spec.mode`` on procedural maps no training or
+    evaluation episode uses, split over ``workers`` processes (the data does not depend
+    on the split). Returns what was done, for train.json and agent.json.
+    """
+    from .imitation import CloneConfig, clone_policy, merge_demonstrations
+
+    if spec.algo != "ppo":
+        raise TrainError(f"--bc-episodes clones A* into a PPO policy; {spec.algo} is not supported")
+    cfg = CloneConfig(episodes=spec.bc_episodes, noise=spec.bc_noise, epochs=spec.bc_epochs, gamma=pcfg.gamma)
+    stage = spec.stages[0]
+    t0 = time.perf_counter()
+    workers = max(1, min(int(workers), cfg.episodes))
+    bounds = np.linspace(0, cfg.episodes, workers + 1).astype(int)
+    jobs = [(stage, spec.mode, spec.small, dict(spec.overrides), cfg, spec.seed, int(a), int(b - a))
+            for a, b in zip(bounds[:-1], bounds[1:])]
+    if report:
+        report(f"cloning A*: collecting {cfg.episodes} demonstrations on {stage} ({spec.mode}, {workers} worker(s))")
+    if workers == 1:
+        parts = [_collect_shard(*jobs[0])]
+    else:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("forkserver")) as pool:
+            parts = list(pool.map(_collect_shard, *zip(*jobs)))
+    demos = merge_demonstrations(parts)
+    del parts
+    t_collect = time.perf_counter() - t0
+    if report:
+        report(f"cloning A*: {len(demos['actions'])} steps from {demos['episodes']} episodes "
+               f"({demos['successes']} reached the goal, {demos['dropped']} had no path) in {t_collect:.0f} s; "
+               f"training {cfg.epochs} epoch(s)")
+    res = clone_policy(model.policy, demos, cfg, spec.seed,
+                       progress=(lambda e, st: report(f"cloning A*: epoch {e}/{cfg.epochs}, accuracy "
+                                                      f"{100 * st['accuracy']:.1f}%, cross-entropy {st['ce']:.3f}"))
+                       if report else None)
+    return {
+        "config": dataclasses.asdict(cfg), "stage": stage, "mode": spec.mode,
+        "episodes": demos["episodes"], "successes": demos["successes"], "dropped": demos["dropped"],
+        "samples": res["samples"], "epochs": res["epochs"], "collect_s": t_collect, "clone_s": res["wall_s"],
+        "wall_s": time.perf_counter() - t0,
+    }
 
 
 def write_state(out: Path, state: TrainState, extra_wall: float = 0.0) -> None:
@@ -358,8 +437,23 @@ def train(spec: TrainSpec, resume: bool = False, progress: Optional[Callable[[di
             model = make_model(spec.algo, pcfg, vec, spec.seed, tensorboard_log=str(out / "tb"), device=spec.device)
             if spec.init:
                 _init_from(model, spec, pcfg, vec)
+        bc = None
+        if not resume and spec.bc_episodes > 0:
+            def say(msg: str) -> None:
+                if progress:
+                    progress({"timesteps": 0, "total": spec.timesteps, "stage": spec.stages[0],
+                              "episodes": 0, "success_rate": 0.0, "fps": 0.0, "event": msg})
+
+            bc = clone_astar(model, spec, pcfg, workers=pcfg.n_envs, report=say)
+            state.wall_s += bc["wall_s"]
+            atomic_write_text(out / "bc.json", json.dumps(bc, indent=2) + "\n")
+        elif (out / "bc.json").is_file():
+            bc = json.loads((out / "bc.json").read_text())
         meta = {"command": spec.command, "git_revision": git_revision(), "stages": spec.stages,
                 "mode": spec.mode, "seed": spec.seed, "preset_name": spec.preset}
+        if bc is not None:
+            meta["behaviour_cloning"] = {k: bc[k] for k in ("config", "stage", "mode", "episodes", "successes",
+                                                            "samples", "wall_s")} | {"final": bc["epochs"][-1]}
         cb = CurriculumCallback(spec, state, out, meta, progress, stop, pcfg)
         t0 = time.perf_counter()
         steps0 = int(model.num_timesteps)
@@ -396,6 +490,8 @@ def train(spec: TrainSpec, resume: bool = False, progress: Optional[Callable[[di
             "done": state.done, "interrupted": interrupted, "stopped": stopped,
             "success_rate_window": cb.success_rate(),
         }
+        if bc is not None:
+            summary["behaviour_cloning"] = meta["behaviour_cloning"]
         atomic_write_text(out / "train.json", json.dumps(summary, indent=2) + "\n")
         if interrupted:
             raise KeyboardInterrupt(summary)

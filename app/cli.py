@@ -257,6 +257,9 @@ def train(
     new_map_every: int = typer.Option(10, min=0, help="Fresh procedural map every N resets (0 = one map per env)."),
     checkpoint_every: int = typer.Option(20_000, min=1, help="Checkpoint interval [steps]."),
     init: Optional[Path] = typer.Option(None, help="Start from this saved agent's weights (fine-tune)."),
+    bc_episodes: int = typer.Option(0, min=0, help="PPO: first clone A* from this many demonstrations on the first stage (0 = off; beyond the paper)."),
+    bc_noise: float = typer.Option(0.2, min=0.0, max=0.99, help="Chance a demonstration step drives a random action (DART), so the data shows recoveries."),
+    bc_epochs: int = typer.Option(4, min=1, help="Passes over the A* demonstrations."),
     torch_threads: int = typer.Option(1, min=1, help="Learner's torch threads (1 is fastest on a busy 2-core machine)."),
     set_: list[str] = typer.Option([], "--set", help="Env setting for every stage, e.g. --set depth.enabled=false (repeatable)."),
     hp: list[str] = typer.Option([], "--hp", help="Preset hyperparameter override, e.g. --hp ent_coef=0.05 (repeatable)."),
@@ -281,13 +284,16 @@ def train(
             + f" --checkpoint-every {checkpoint_every}" + "".join(f" --set {s}" for s in set_)
             + "".join(f" --hp {h}" for h in hp)
             + (f" --init {init}" if init else "")
+            + (f" --bc-episodes {bc_episodes} --bc-noise {bc_noise} --bc-epochs {bc_epochs}" if bc_episodes else "")
         )
+        if bc_episodes and algo != "ppo":
+            raise UserError(f"--bc-episodes clones A* into a PPO policy; it does not apply to {algo}")
         spec = TrainSpec(
             algo=algo, stages=_split(stages), timesteps=timesteps, preset=preset, network=network, n_envs=n_envs,
             seed=seed, out=str(out), mode=mode, small=small, promote_at=promote_at, window=window,
             new_map_every=new_map_every, checkpoint_every=checkpoint_every, command=command,
             overrides=parse_settings(set_), init=str(init) if init else "", torch_threads=torch_threads,
-            hyper=parse_hyper(algo, preset, hp),
+            hyper=parse_hyper(algo, preset, hp), bc_episodes=bc_episodes, bc_noise=bc_noise, bc_epochs=bc_epochs,
         )
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
     from rich.console import Console

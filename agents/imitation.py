@@ -1,0 +1,196 @@
+"""Behaviour cloning of the A* planner into a PPO policy (beyond the paper).
+
+PPO from scratch, or from the scene1 policy, learns scene2's craters slowly: over
+280k physics steps its training success stayed at 30-45 % with no trend, every failure
+a pitch or roll past 20° at a crater wall. The A* follower, which sees the whole map,
+reaches 98.5 % of the same goals. So before the RL stage the policy can first learn to
+imitate A* from its own sensors (depth, lidar and the goal state; never the map), and
+PPO then fine-tunes it with the paper's reward.
+
+Demonstrations follow DART (Laskey et al. 2017): the expert labels every step, but
+with probability ``noise`` a random action is driven instead, so the data holds the
+recoveries a cloned policy needs once it drifts off the expert's path. Episodes on
+which A* finds no path are dropped (the expert would only drive straight at the goal).
+
+Besides the action (cross-entropy), the critic learns the discounted return of each
+demonstration step, so PPO's first updates do not start from an untrained value.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass
+from typing import Any, Callable, Optional
+
+import numpy as np
+
+#: Map seeds of demonstrations: away from training's (< 2**31) and evaluation's (2**40 +).
+DEMO_MAP_SEED_BASE = 2**36
+
+
+@dataclass(frozen=True)
+class CloneConfig:
+    """What ``train --bc-episodes`` does before RL (recorded in the run)."""
+
+    episodes: int = 0  # A* demonstration episodes (0 = no cloning)
+    noise: float = 0.2  # [-] DART: chance a random action is driven instead of the expert's
+    episodes_per_map: int = 5  # demonstrations per procedural map
+    epochs: int = 4  # passes over the demonstrations
+    batch_size: int = 256
+    lr: float = 3e-4
+    value_coef: float = 0.5  # weight of the critic's return regression
+    gamma: float = 0.99  # discount of the returns the critic regresses on
+
+
+class CloneError(ValueError):
+    """Bad cloning input (no demonstrations, noise out of range)."""
+
+
+def _check(cfg: CloneConfig) -> None:
+    if cfg.episodes < 1:
+        raise CloneError(f"--bc-episodes must be at least 1 to clone A*, got {cfg.episodes}")
+    if not 0.0 <= cfg.noise < 1.0:
+        raise CloneError(f"--bc-noise must be in [0, 1), got {cfg.noise}")
+    if cfg.epochs < 1 or cfg.batch_size < 1 or not cfg.lr > 0:
+        raise CloneError(f"cloning needs epochs ≥ 1, batch_size ≥ 1 and lr > 0, got {asdict(cfg)}")
+
+
+def collect_demonstrations(env, cfg: CloneConfig, seed: int, first: int = 0, count: Optional[int] = None,
+                           ) -> dict[str, Any]:
+    """Drive A* episodes ``first .. first+count-1`` in ``env`` with DART noise.
+
+    Episode k starts from ``env.reset(seed=seed + k)`` on procedural map
+    ``DEMO_MAP_SEED_BASE + seed + k // episodes_per_map`` and draws its noise from its
+    own generator, so a split into shards (one per worker) gives the same data.
+
+    Returns a dict with ``obs`` (dict of stacked arrays), ``actions`` (the expert's
+    labels), ``returns`` (discounted return from each step), and the counts
+    ``episodes`` (kept), ``successes`` and ``dropped`` (A* found no path).
+    """
+    from .astar import AStarAgent
+
+    _check(cfg)
+    count = cfg.episodes - first if count is None else count
+    expert = AStarAgent()
+    n_actions = int(env.action_space.n)
+    keys = list(env.observation_space.spaces)
+    buf: dict[str, list[np.ndarray]] = {k: [] for k in keys}
+    actions: list[np.ndarray] = []
+    returns: list[np.ndarray] = []
+    successes = dropped = kept = 0
+    procedural = getattr(env, "_fixed_map", None) is None
+    for k in range(first, first + count):
+        rng = np.random.default_rng([seed, k])
+        opts = {"map_seed": DEMO_MAP_SEED_BASE + seed + k // max(1, cfg.episodes_per_map)} if procedural else {}
+        obs, info = env.reset(seed=seed + k, options=opts)
+        expert.reset(env)
+        if expert.plan_error is not None:
+            dropped += 1
+            continue
+        ep_obs: dict[str, list[np.ndarray]] = {key: [] for key in keys}
+        ep_act: list[int] = []
+        ep_rew: list[float] = []
+        while True:
+            label = int(expert.predict(obs, env))
+            for key in keys:
+                ep_obs[key].append(obs[key])
+            ep_act.append(label)
+            drive = int(rng.integers(n_actions)) if rng.random() < cfg.noise else label
+            obs, reward, term, trunc, info = env.step(drive)
+            ep_rew.append(float(reward))
+            if term or trunc:
+                break
+        g, ret = 0.0, np.empty(len(ep_rew), np.float32)
+        for t in range(len(ep_rew) - 1, -1, -1):
+            g = ep_rew[t] + cfg.gamma * g
+            ret[t] = g
+        for key in keys:
+            buf[key].append(np.stack(ep_obs[key]))
+        actions.append(np.asarray(ep_act, np.int64))
+        returns.append(ret)
+        kept += 1
+        successes += bool(info.get("is_success"))
+    space = env.observation_space.spaces
+    return {
+        "obs": {key: (np.concatenate(v) if v else np.zeros((0, *space[key].shape), space[key].dtype))
+                for key, v in buf.items()},
+        "actions": np.concatenate(actions) if actions else np.zeros(0, np.int64),
+        "returns": np.concatenate(returns) if returns else np.zeros(0, np.float32),
+        "episodes": kept,
+        "successes": successes,
+        "dropped": dropped,
+    }
+
+
+def merge_demonstrations(parts: list[dict[str, Any]]) -> dict[str, Any]:
+    """Concatenate shards from :func:`collect_demonstrations`, in order."""
+    if not parts:
+        raise CloneError("no demonstration shards to merge")
+    merged = {
+        "obs": {k: np.concatenate([p["obs"][k] for p in parts]) for k in parts[0]["obs"]},
+        "actions": np.concatenate([p["actions"] for p in parts]),
+        "returns": np.concatenate([p["returns"] for p in parts]),
+    }
+    for key in ("episodes", "successes", "dropped"):
+        merged[key] = int(sum(p[key] for p in parts))
+    if not len(merged["actions"]):
+        raise CloneError(f"A* found no path in any of the {merged['dropped']} demonstration episodes; nothing to clone")
+    return merged
+
+
+def clone_policy(policy, demos: dict[str, Any], cfg: CloneConfig, seed: int,
+                 progress: Optional[Callable[[int, dict[str, float]], None]] = None) -> dict[str, Any]:
+    """Train an SB3 actor-critic ``policy`` on the demonstrations; returns per-epoch stats.
+
+    The loss is cross-entropy on the expert's action plus ``value_coef`` times the
+    squared error of the critic against the discounted return. Accuracy is the share of
+    steps where the policy's most likely action is the expert's.
+    """
+    import torch as th
+
+    _check(cfg)
+    obs, actions, returns = demos["obs"], demos["actions"], demos["returns"]
+    n = len(actions)
+    gen = np.random.default_rng(seed)
+    opt = th.optim.Adam(policy.parameters(), lr=cfg.lr)
+    device = policy.device
+    policy.set_training_mode(True)
+    history = []
+    t0 = time.perf_counter()
+    for epoch in range(cfg.epochs):
+        order = gen.permutation(n)
+        tot = {"loss": 0.0, "ce": 0.0, "value": 0.0, "accuracy": 0.0}
+        for b in range(0, n, cfg.batch_size):
+            idx = order[b:b + cfg.batch_size]
+            ob = {k: th.as_tensor(v[idx], device=device) for k, v in obs.items()}
+            act = th.as_tensor(actions[idx], device=device)
+            ret = th.as_tensor(returns[idx], device=device)
+            features = policy.extract_features(ob)
+            if policy.share_features_extractor:
+                latent_pi, latent_vf = policy.mlp_extractor(features)
+            else:
+                latent_pi = policy.mlp_extractor.forward_actor(features[0])
+                latent_vf = policy.mlp_extractor.forward_critic(features[1])
+            logits = policy.action_net(latent_pi)
+            values = policy.value_net(latent_vf)
+            ce = th.nn.functional.cross_entropy(logits, act)
+            v_loss = th.nn.functional.mse_loss(values.flatten(), ret)
+            loss = ce + cfg.value_coef * v_loss
+            opt.zero_grad()
+            loss.backward()
+            th.nn.utils.clip_grad_norm_(policy.parameters(), 0.5)
+            opt.step()
+            best = logits.detach().argmax(dim=1)
+            m = len(idx)
+            tot["loss"] += float(loss.detach()) * m
+            tot["ce"] += float(ce.detach()) * m
+            tot["value"] += float(v_loss.detach()) * m
+            tot["accuracy"] += float((best == act).float().mean()) * m
+        stats = {k: v / n for k, v in tot.items()}
+        stats["epoch"] = epoch + 1
+        history.append(stats)
+        if progress:
+            progress(epoch + 1, stats)
+    policy.set_training_mode(False)
+    return {"samples": n, "epochs": history, "wall_s": time.perf_counter() - t0,
+            "chance_ce": math.log(int(policy.action_space.n))}

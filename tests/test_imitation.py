@@ -1,0 +1,118 @@
+"""Behaviour cloning of A* (train --bc-episodes): demonstrations, the cloning loss, the CLI."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from stable_baselines3.common.vec_env import DummyVecEnv
+from typer.testing import CliRunner
+
+from agents.algos import make_model, preset
+from agents.imitation import CloneConfig, CloneError, clone_policy, collect_demonstrations, merge_demonstrations
+from agents.store import read_agent_info
+from app.cli import app
+from lunar_env.env import ACTIONS, LunarRoverEnv
+
+runner = CliRunner()
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = LunarRoverEnv("scene1", small=True)
+    yield e
+    e.close()
+
+
+def _same(a, b):
+    assert np.array_equal(a["actions"], b["actions"])
+    assert np.array_equal(a["returns"], b["returns"])
+    for k in a["obs"]:
+        assert np.array_equal(a["obs"][k], b["obs"][k])
+
+
+def test_demonstrations_are_reproducible_and_do_not_depend_on_the_split(env):
+    cfg = CloneConfig(episodes=4, noise=0.3)
+    whole = collect_demonstrations(env, cfg, seed=5)
+    again = collect_demonstrations(env, cfg, seed=5)
+    halves = merge_demonstrations([collect_demonstrations(env, cfg, seed=5, first=0, count=2),
+                                   collect_demonstrations(env, cfg, seed=5, first=2, count=2)])
+    _same(whole, again)
+    _same(whole, halves)
+    n = len(whole["actions"])
+    assert n > 20 and whole["episodes"] + whole["dropped"] == 4
+    assert all(len(v) == n for v in whole["obs"].values()) and len(whole["returns"]) == n
+    assert whole["actions"].min() >= 0 and whole["actions"].max() < len(ACTIONS)
+    assert np.isfinite(whole["returns"]).all()
+    other = collect_demonstrations(env, cfg, seed=6)
+    assert not np.array_equal(other["actions"][:50], whole["actions"][:50])
+
+
+def test_noise_free_demonstrations_are_the_expert_reaching_its_goals(env):
+    d = collect_demonstrations(env, CloneConfig(episodes=3, noise=0.0), seed=0)
+    assert d["successes"] == d["episodes"] == 3  # A* reaches every scene1 goal
+    # the return of an episode's first step includes the goal reward, discounted
+    starts = np.flatnonzero(np.r_[True, np.diff(d["obs"]["state"][:, 1]) > 0.5])
+    assert (d["returns"][starts] > 0).all()
+
+
+def test_bad_cloning_settings_are_refused(env):
+    with pytest.raises(CloneError, match="bc-noise"):
+        collect_demonstrations(env, CloneConfig(episodes=2, noise=1.0), seed=0)
+    with pytest.raises(CloneError, match="bc-episodes"):
+        collect_demonstrations(env, CloneConfig(episodes=0), seed=0)
+
+
+def test_cloning_makes_the_policy_imitate_the_expert():
+    """Cloning fits A*'s actions, and the fast preset's heading gain is what lets it."""
+    import torch as th
+
+    env = LunarRoverEnv("scene1", small=True, overrides={"start_yaw_jitter_deg": 180.0})
+    demos = collect_demonstrations(env, CloneConfig(episodes=6, noise=0.2), seed=1)
+    obs = {k: th.as_tensor(v) for k, v in demos["obs"].items()}
+    acts = th.as_tensor(demos["actions"])
+    majority = np.bincount(demos["actions"]).max() / len(acts)
+    cfg = CloneConfig(episodes=6, epochs=20, lr=3e-3, batch_size=64)
+    fitted = {}
+    for gain in (10.0, 1.0):
+        th.manual_seed(0)
+        pcfg = preset("ppo", "fast", network="light", heading_gain=gain)
+        model = make_model("ppo", pcfg, DummyVecEnv([lambda: env]), seed=0, device="cpu")
+        res = clone_policy(model.policy, demos, cfg, seed=0)
+        assert res["samples"] == len(acts) and len(res["epochs"]) == 20
+        with th.no_grad():
+            best = model.policy.get_distribution(obs).distribution.probs.argmax(dim=1)
+        fitted[gain] = float((best == acts).float().mean())
+        assert abs(fitted[gain] - res["epochs"][-1]["accuracy"]) < 0.1
+    env.close()
+    assert majority < 0.8
+    assert fitted[10.0] > 0.9, fitted  # the fast preset's network follows the expert
+    assert fitted[1.0] < majority + 0.05, fitted  # at gain 1 it still picks the commonest action
+
+
+def test_train_cli_clones_then_trains_and_records_it(tmp_path):
+    out = tmp_path / "bc"
+    r = runner.invoke(app, ["train", "--algo", "ppo", "--stages", "scene1", "--timesteps", "200", "--small",
+                            "--n-envs", "1", "--seed", "2", "--out", str(out), "--bc-episodes", "3",
+                            "--bc-epochs", "1", "--json"])
+    assert r.exit_code == 0, r.output
+    summary = json.loads((out / "train.json").read_text())
+    bc = summary["behaviour_cloning"]
+    assert bc["episodes"] == 3 and bc["samples"] > 20 and bc["stage"] == "scene1"
+    assert 0.0 <= bc["final"]["accuracy"] <= 1.0
+    assert read_agent_info(out)["behaviour_cloning"]["samples"] == bc["samples"]
+    assert "--bc-episodes 3" in read_agent_info(out)["command"]
+    assert json.loads((out / "bc.json").read_text())["epochs"][0]["epoch"] == 1
+
+
+def test_train_cli_refuses_cloning_into_dqn(tmp_path):
+    p = subprocess.run([sys.executable, "-m", "app.cli", "train", "--algo", "dqn", "--stages", "scene1", "--small",
+                        "--timesteps", "100", "--out", str(tmp_path / "d"), "--bc-episodes", "2"],
+                       capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert p.returncode == 2 and "PPO" in p.stderr and "dqn" in p.stderr and "Traceback" not in p.stderr
+    assert not (tmp_path / "d").exists()
