@@ -66,17 +66,15 @@ PRESETS: dict[str, dict[str, Any]] = {
     "ppo": {
         "paper": PPOPreset(),
         # Fast: learns scene1 in minutes on 2 CPU cores. Shared learning rate 3e-4 (SB3's
-        # default), wider clip, fewer epochs on bigger batches, a little entropy, and the
-        # heading error amplified 10x at the network input.
+        # default), wider clip, fewer epochs on bigger batches, a little entropy.
         "fast": PPOPreset(
             n_steps=256, batch_size=128, n_epochs=4, clip_range=0.2, actor_lr=3e-4, critic_lr=3e-4,
-            ent_coef=0.01, separate_networks=False, heading_gain=10.0,
+            ent_coef=0.01, separate_networks=False,
         ),
     },
     "dqn": {
         "paper": DQNPreset(),
-        "fast": DQNPreset(learning_starts=500, target_update_interval=500, exploration_fraction=0.3,
-                          heading_gain=10.0),
+        "fast": DQNPreset(learning_starts=500, target_update_interval=500, exploration_fraction=0.3),
     },
 }
 

@@ -13,7 +13,8 @@ merged. At gain 1 (the paper's network as written, and every agent trained befor
 gain existed) a 10° error is 0.055 at the input, and the policy needs weights of order
 20 to steer on it: behaviour cloning of A* on scene1 stayed at the majority action for
 hundreds of updates, while at gain 10 it matched 96 % of the expert's actions in the
-same updates (tests/test_imitation.py). The fast presets use 10.
+same updates (tests/test_imitation.py). The presets keep 1, so every agent trained
+before stays valid; ``train --hp heading_gain=10`` sets it for a new run.
 """
 
 from __future__ import annotations

@@ -262,9 +262,9 @@ class CurriculumCallback(BaseCallback):
         }
 
 
-def _init_from(model, spec: TrainSpec, pcfg, vec) -> None:
-    """Load a saved agent's weights into ``model`` (same algorithm, network and spaces)."""
-    from .store import AgentError, load_policy, read_agent_info
+def _check_init(spec: TrainSpec, pcfg) -> None:
+    """Refuse an ``--init`` agent of another algorithm, network or heading gain (before the run folder is made)."""
+    from .store import AgentError, read_agent_info
 
     info = read_agent_info(Path(spec.init))
     if (info.get("algo"), info.get("network")) != (spec.algo, pcfg.network) or (
@@ -281,6 +281,12 @@ def _init_from(model, spec: TrainSpec, pcfg, vec) -> None:
             f"--init {spec.init} was trained with heading_gain {gain:g}; this run's preset has "
             f"{float(pcfg.heading_gain):g}: add --hp heading_gain={gain:g} to fine-tune it"
         )
+
+
+def _init_from(model, spec: TrainSpec, vec) -> None:
+    """Load a saved agent's weights into ``model`` (checked by :func:`_check_init`)."""
+    from .store import load_policy
+
     src = load_policy(Path(spec.init), vec.observation_space, vec.action_space)
     model.policy.load_state_dict(src.model.policy.state_dict())
     if spec.algo == "dqn":
@@ -416,6 +422,8 @@ def train(spec: TrainSpec, resume: bool = False, progress: Optional[Callable[[di
     torch.set_num_threads(max(1, int(spec.torch_threads)))
     overrides = {k: v for k, v in (("network", spec.network), ("n_envs", spec.n_envs)) if v is not None}
     pcfg = preset(spec.algo, spec.preset, **{**spec.hyper, **overrides})
+    if spec.init and not resume:
+        _check_init(spec, pcfg)
     out.mkdir(parents=True, exist_ok=True)
     (out / "tb").mkdir(exist_ok=True)
     atomic_write_text(out / "config.yaml", yaml.safe_dump(_resolved_config(spec, pcfg), sort_keys=False))
@@ -436,7 +444,7 @@ def train(spec: TrainSpec, resume: bool = False, progress: Optional[Callable[[di
         else:
             model = make_model(spec.algo, pcfg, vec, spec.seed, tensorboard_log=str(out / "tb"), device=spec.device)
             if spec.init:
-                _init_from(model, spec, pcfg, vec)
+                _init_from(model, spec, vec)
         bc = None
         if not resume and spec.bc_episodes > 0:
             def say(msg: str) -> None:

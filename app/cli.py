@@ -42,10 +42,11 @@ def _user_errors() -> tuple[type[BaseException], ...]:
 
     errors: list[type[BaseException]] = [UserError, ConfigError, TerrainError, FileNotFoundError]
     try:
+        from agents.imitation import CloneError
         from agents.store import AgentError
         from agents.train import TrainError
 
-        errors += [AgentError, TrainError]
+        errors += [AgentError, TrainError, CloneError]
     except ImportError:  # the agents' stack (torch) is not installed
         pass
     try:

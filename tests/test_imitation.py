@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 
 from agents.algos import make_model, preset
 from agents.imitation import CloneConfig, CloneError, clone_policy, collect_demonstrations, merge_demonstrations
-from agents.store import read_agent_info
+from agents.store import load_policy, read_agent_info
 from app.cli import app
 from lunar_env.env import ACTIONS, LunarRoverEnv
 
@@ -69,7 +69,7 @@ def test_bad_cloning_settings_are_refused(env):
 
 
 def test_cloning_makes_the_policy_imitate_the_expert():
-    """Cloning fits A*'s actions, and the fast preset's heading gain is what lets it."""
+    """Cloning fits A*'s actions, and amplifying the heading error (--hp heading_gain=10) is what lets it."""
     import torch as th
 
     env = LunarRoverEnv("scene1", small=True, overrides={"start_yaw_jitter_deg": 180.0})
@@ -91,7 +91,7 @@ def test_cloning_makes_the_policy_imitate_the_expert():
         assert abs(fitted[gain] - res["epochs"][-1]["accuracy"]) < 0.1
     env.close()
     assert majority < 0.8
-    assert fitted[10.0] > 0.9, fitted  # the fast preset's network follows the expert
+    assert fitted[10.0] > 0.9, fitted  # with the gain the network follows the expert
     assert fitted[1.0] < majority + 0.05, fitted  # at gain 1 it still picks the commonest action
 
 
@@ -99,7 +99,7 @@ def test_train_cli_clones_then_trains_and_records_it(tmp_path):
     out = tmp_path / "bc"
     r = runner.invoke(app, ["train", "--algo", "ppo", "--stages", "scene1", "--timesteps", "200", "--small",
                             "--n-envs", "1", "--seed", "2", "--out", str(out), "--bc-episodes", "3",
-                            "--bc-epochs", "1", "--json"])
+                            "--bc-epochs", "1", "--hp", "heading_gain=10", "--json"])
     assert r.exit_code == 0, r.output
     summary = json.loads((out / "train.json").read_text())
     bc = summary["behaviour_cloning"]
@@ -108,6 +108,16 @@ def test_train_cli_clones_then_trains_and_records_it(tmp_path):
     assert read_agent_info(out)["behaviour_cloning"]["samples"] == bc["samples"]
     assert "--bc-episodes 3" in read_agent_info(out)["command"]
     assert json.loads((out / "bc.json").read_text())["epochs"][0]["epoch"] == 1
+    # the gain travels with the agent, and fine-tuning it under another gain is refused
+    e = LunarRoverEnv("scene1", small=True)
+    agent = load_policy(out, e.observation_space, e.action_space)
+    assert float(agent.model.policy.features_extractor.state_gain[0]) == 10.0
+    e.close()
+    p = subprocess.run([sys.executable, "-m", "app.cli", "train", "--stages", "scene1", "--small", "--timesteps", "64",
+                        "--n-envs", "1", "--out", str(tmp_path / "ft"), "--init", str(out)],
+                       capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert p.returncode == 2 and "--hp heading_gain=10" in p.stderr and "Traceback" not in p.stderr, p.stderr
+    assert not (tmp_path / "ft").exists()  # refused before the run folder was made
 
 
 def test_train_cli_refuses_cloning_into_dqn(tmp_path):
