@@ -467,7 +467,10 @@ def train(spec: TrainSpec, resume: bool = False, progress: Optional[Callable[[di
         steps0 = int(model.num_timesteps)
         interrupted = False
         if threading.current_thread() is threading.main_thread():
-            # Ctrl-C must reach the learner even if something it loaded ignored SIGINT.
+            # Ctrl-C must reach the learner. A process started in the background of a
+            # non-interactive shell (`cmd &` in a script, as CI runs) inherits SIGINT
+            # ignored, and Python then keeps SIG_IGN instead of installing its handler:
+            # `bash -c 'python -c "import signal; print(signal.getsignal(2))" &'` prints 1.
             signal.signal(signal.SIGINT, signal.default_int_handler)
         try:
             model.learn(total_timesteps=spec.timesteps - state.timesteps, callback=cb,
