@@ -150,6 +150,18 @@ def _sample_memory(pid: int, seconds: float, pause: Callable[[float], None]) -> 
     return peak
 
 
+def _measure_idle(res, pid, seconds, wait, traffic, panel_text, log) -> None:
+    """Memory, then scene updates and bytes per second over up to 10 s with nobody clicking."""
+    res["rss_mb_idle"] = memory(pid)
+    wait(2.0)
+    t = time.monotonic()
+    wait(min(10.0, seconds))
+    res["idle"] = traffic.rates(t)
+    res["idle"]["playback_steps_per_s"] = _playback_rate(panel_text())
+    log(f"serve-bench: idle {res['idle']['scene_updates_per_s']:.1f} updates/s, "
+        f"{res['idle']['bytes_per_s'] / 1e3:.0f} kB/s")
+
+
 def _measure_chromium(res, browser, url, t0, pid, train, seconds, shots, log) -> None:
     from .browser import LabPage, canvas_report
 
@@ -169,14 +181,7 @@ def _measure_chromium(res, browser, url, t0, pid, train, seconds, shots, log) ->
     page.dismiss_notifications()
     res["screenshots"].append(page.screenshot(str(shots / "first_view.png")))
     log(f"serve-bench: first view after {res['first_view_s']:.1f} s")
-    res["rss_mb_idle"] = memory(pid)
-    page.pause(2.0)
-    t = time.monotonic()
-    page.pause(min(10.0, seconds))
-    res["idle"] = page.traffic.rates(t)
-    res["idle"]["playback_steps_per_s"] = _playback_rate(page.panel_text())
-    log(f"serve-bench: idle {res['idle']['scene_updates_per_s']:.1f} updates/s, "
-        f"{res['idle']['bytes_per_s'] / 1e3:.0f} kB/s")
+    _measure_idle(res, pid, seconds, page.pause, page.traffic, page.panel_text, log)
     if not train:
         return
     page.tab("Train")
@@ -211,14 +216,7 @@ def _measure_websocket(res, url, t0, pid, train, seconds, log) -> None:
     res["scene_delivered_s"] = c.traffic.scene_delivered_at() - t0
     res["first_view_s"] = None  # nothing is drawn: see scene_delivered_s
     log(f"serve-bench: scene delivered after {res['scene_delivered_s']:.1f} s")
-    res["rss_mb_idle"] = memory(pid)
-    time.sleep(2.0)
-    t = time.monotonic()
-    time.sleep(min(10.0, seconds))
-    res["idle"] = c.traffic.rates(t)
-    res["idle"]["playback_steps_per_s"] = _playback_rate(c.text_of("lunar-demo lab"))
-    log(f"serve-bench: idle {res['idle']['scene_updates_per_s']:.1f} updates/s, "
-        f"{res['idle']['bytes_per_s'] / 1e3:.0f} kB/s")
+    _measure_idle(res, pid, seconds, time.sleep, c.traffic, lambda: c.text_of("lunar-demo lab"), log)
     if not train:
         c.close()
         return
