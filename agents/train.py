@@ -412,8 +412,8 @@ def train(spec: TrainSpec, resume: bool = False, progress: Optional[Callable[[di
         state = TrainState()
     for s in spec.stages:
         load_stage(s, small=spec.small)  # unknown stages fail here, with the list of valid ones
-    if spec.timesteps < 1:
-        raise TrainError("--timesteps must be at least 1")
+    if spec.timesteps < (0 if spec.bc_episodes > 0 else 1):
+        raise TrainError("--timesteps must be at least 1 (0 only with --bc-episodes: clone A* and stop)")
 
     import torch
 

@@ -244,7 +244,7 @@ def _split(csv_text: str) -> list[str]:
 def train(
     algo: str = typer.Option("ppo", help="ppo or dqn."),
     stages: str = typer.Option("scene1,scene2,scene3", help="Curriculum stages, in order."),
-    timesteps: int = typer.Option(100_000, min=1, help="Total env steps over all stages."),
+    timesteps: int = typer.Option(100_000, min=0, help="Total env steps over all stages (0 with --bc-episodes: clone only)."),
     preset: str = typer.Option("fast", help="Hyperparameters: paper (Tables 2/4) or fast (CPU minutes)."),
     network: Optional[str] = typer.Option(None, help="Override the preset's network: paper or light."),
     n_envs: Optional[int] = typer.Option(None, min=1, help="Parallel envs (default: the preset's)."),

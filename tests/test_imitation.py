@@ -126,3 +126,16 @@ def test_train_cli_refuses_cloning_into_dqn(tmp_path):
                        capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert p.returncode == 2 and "PPO" in p.stderr and "dqn" in p.stderr and "Traceback" not in p.stderr
     assert not (tmp_path / "d").exists()
+
+
+def test_clone_only_run_makes_an_agent_without_rl(tmp_path):
+    out = tmp_path / "c"
+    r = runner.invoke(app, ["train", "--stages", "scene1", "--timesteps", "0", "--small", "--n-envs", "1",
+                            "--out", str(out), "--bc-episodes", "2", "--bc-epochs", "1"])
+    assert r.exit_code == 0, r.output
+    summary = json.loads((out / "train.json").read_text())
+    assert summary["timesteps"] == 0 and summary["episodes"] == 0 and summary["behaviour_cloning"]["samples"] > 0
+    e = LunarRoverEnv("scene1", small=True)
+    obs, _ = e.reset(seed=0)
+    assert 0 <= load_policy(out, e.observation_space, e.action_space).act(obs) < len(ACTIONS)
+    e.close()
