@@ -262,6 +262,35 @@ class CurriculumCallback(BaseCallback):
         }
 
 
+def _check_memory(spec: TrainSpec, pcfg, resume: bool) -> None:
+    """Refuse a DQN replay buffer, or A* demonstrations, that would not fit ``max_buffer_gb``.
+
+    Both hold whole observations in memory (about 26 kB each with the uint8 depth
+    stack); the demonstrations' bound assumes every episode runs to the stage's T.
+    """
+    from curricula import load_stage
+    from lunar_env.env import LunarRoverEnv
+
+    env = LunarRoverEnv(spec.stages[0], mode=spec.mode, small=spec.small, overrides=spec.overrides or None)
+    per = transition_bytes(env.observation_space)
+    env.close()
+    if spec.algo == "dqn":
+        need = pcfg.buffer_size * per / 2**30
+        if need > spec.max_buffer_gb:
+            raise TrainError(
+                f"DQN replay buffer of {pcfg.buffer_size} transitions needs {need:.1f} GB "
+                f"(> --max-buffer-gb {spec.max_buffer_gb}); lower buffer_size or raise the limit"
+            )
+    if spec.bc_episodes > 0 and not resume:
+        t = load_stage(spec.stages[0], small=spec.small, overrides=spec.overrides or None).max_steps
+        need = spec.bc_episodes * t * (per / 2) / 2**30
+        if need > spec.max_buffer_gb:
+            raise TrainError(
+                f"{spec.bc_episodes} A* demonstrations of up to {t} steps on {spec.stages[0]} may need "
+                f"{need:.1f} GB (> --max-buffer-gb {spec.max_buffer_gb}); use fewer --bc-episodes or raise the limit"
+            )
+
+
 def _check_init(spec: TrainSpec, pcfg) -> None:
     """Refuse an ``--init`` agent of another algorithm, network or heading gain (before the run folder is made)."""
     from .store import AgentError, read_agent_info
@@ -424,6 +453,7 @@ def train(spec: TrainSpec, resume: bool = False, progress: Optional[Callable[[di
     pcfg = preset(spec.algo, spec.preset, **{**spec.hyper, **overrides})
     if spec.init and not resume:
         _check_init(spec, pcfg)
+    _check_memory(spec, pcfg, resume)
     out.mkdir(parents=True, exist_ok=True)
     (out / "tb").mkdir(exist_ok=True)
     atomic_write_text(out / "config.yaml", yaml.safe_dump(_resolved_config(spec, pcfg), sort_keys=False))
@@ -431,13 +461,6 @@ def train(spec: TrainSpec, resume: bool = False, progress: Optional[Callable[[di
     stage = spec.stages[state.stage_index]
     vec = make_vec_env(spec, stage, pcfg.n_envs)
     try:
-        if spec.algo == "dqn":
-            need = pcfg.buffer_size * transition_bytes(vec.observation_space) / 2**30
-            if need > spec.max_buffer_gb:
-                raise TrainError(
-                    f"DQN replay buffer of {pcfg.buffer_size} transitions needs {need:.1f} GB "
-                    f"(> --max-buffer-gb {spec.max_buffer_gb}); lower buffer_size or raise the limit"
-                )
         if resume:
             model = ALGO_CLASSES[spec.algo].load(out / "checkpoint" / "model.zip", env=vec, device=spec.device,
                                                  tensorboard_log=str(out / "tb"))

@@ -261,6 +261,7 @@ def train(
     bc_episodes: int = typer.Option(0, min=0, help="PPO: first clone A* from this many demonstrations on the first stage (0 = off; beyond the paper)."),
     bc_noise: float = typer.Option(0.2, min=0.0, max=0.99, help="Chance a demonstration step drives a random action (DART), so the data shows recoveries."),
     bc_epochs: int = typer.Option(4, min=1, help="Passes over the A* demonstrations."),
+    max_buffer_gb: float = typer.Option(4.0, min=0.01, help="Refuse a DQN replay buffer or A* demonstrations larger than this [GB]."),
     torch_threads: int = typer.Option(1, min=1, help="Learner's torch threads (1 is fastest on a busy 2-core machine)."),
     set_: list[str] = typer.Option([], "--set", help="Env setting for every stage, e.g. --set depth.enabled=false (repeatable)."),
     hp: list[str] = typer.Option([], "--hp", help="Preset hyperparameter override, e.g. --hp ent_coef=0.05 (repeatable)."),
@@ -286,6 +287,7 @@ def train(
             + "".join(f" --hp {h}" for h in hp)
             + (f" --init {init}" if init else "")
             + (f" --bc-episodes {bc_episodes} --bc-noise {bc_noise} --bc-epochs {bc_epochs}" if bc_episodes else "")
+            + (f" --max-buffer-gb {max_buffer_gb}" if max_buffer_gb != 4.0 else "")
         )
         if bc_episodes and algo != "ppo":
             raise UserError(f"--bc-episodes clones A* into a PPO policy; it does not apply to {algo}")
@@ -295,6 +297,7 @@ def train(
             new_map_every=new_map_every, checkpoint_every=checkpoint_every, command=command,
             overrides=parse_settings(set_), init=str(init) if init else "", torch_threads=torch_threads,
             hyper=parse_hyper(algo, preset, hp), bc_episodes=bc_episodes, bc_noise=bc_noise, bc_epochs=bc_epochs,
+            max_buffer_gb=max_buffer_gb,
         )
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
     from rich.console import Console

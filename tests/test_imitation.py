@@ -139,3 +139,14 @@ def test_clone_only_run_makes_an_agent_without_rl(tmp_path):
     obs, _ = e.reset(seed=0)
     assert 0 <= load_policy(out, e.observation_space, e.action_space).act(obs) < len(ACTIONS)
     e.close()
+
+
+@pytest.mark.parametrize("extra, says", [
+    (["--algo", "ppo", "--stages", "scene2", "--bc-episodes", "5000"], "A* demonstrations"),
+    (["--algo", "dqn", "--stages", "scene1", "--hp", "buffer_size=1000000"], "replay buffer"),
+])
+def test_runs_that_would_not_fit_in_memory_are_refused_before_anything_is_written(tmp_path, extra, says):
+    p = subprocess.run([sys.executable, "-m", "app.cli", "train", "--timesteps", "100", "--out", str(tmp_path / "m"),
+                        *extra], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert p.returncode == 2 and says in p.stderr and "--max-buffer-gb" in p.stderr and "Traceback" not in p.stderr
+    assert not (tmp_path / "m").exists()
