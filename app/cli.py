@@ -328,9 +328,14 @@ def train(
             _log(f"interrupted: saved {s.get('timesteps', '?')} steps to {s['out']}; "
                  f"continue with `lunar-demo train --resume {s['out']}`")
             raise SystemExit(130)
-    human = (f"trained {summary['algo']} ({summary['preset']}, {summary['network']} network) for "
-             f"{summary['timesteps']} steps in {summary['wall_s']:.0f} s ({summary['fps']:.0f} steps/s); "
-             f"ended on {summary['stage']}; agent in {summary['out']}")
+    bc = summary.get("behaviour_cloning")
+    cloned = (f"cloned A* from {bc['episodes']} demonstrations ({bc['samples']} steps, final accuracy "
+              f"{100 * bc['final']['accuracy']:.1f}%) in {bc['wall_s']:.0f} s; " if bc else "")
+    human = cloned + (
+        f"trained {summary['algo']} ({summary['preset']}, {summary['network']} network) for "
+        f"{summary['timesteps']} steps in {summary['wall_s']:.0f} s ({summary['fps']:.0f} steps/s); "
+        f"ended on {summary['stage']}; agent in {summary['out']}"
+        if summary["timesteps"] or not bc else f"no RL steps; agent in {summary['out']}")
     _emit(summary, as_json, human)
 
 
