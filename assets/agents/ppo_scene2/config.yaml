@@ -3,12 +3,12 @@ spec:
   stages:
   - scene2
   - scene3
-  timesteps: 560000
+  timesteps: 640000
   preset: fast
   network: null
   n_envs: null
-  seed: 3
-  out: runs/ppo-curriculum-5
+  seed: 4
+  out: runs/ppo-curriculum-6
   mode: physics
   small: false
   promote_at: 0.95
@@ -23,11 +23,15 @@ spec:
     critic_lr: 0.0001
     clip_range: 0.1
     n_steps: 512
-  init: assets/agents/ppo_scene1
-  command: lunar-demo train --algo ppo --stages scene2,scene3 --timesteps 560000 --preset
-    fast --seed 3 --out runs/ppo-curriculum-5 --mode physics --promote-at 0.95 --window
+    heading_gain: 1.0
+  init: assets/agents/ppo_scene3
+  bc_episodes: 0
+  bc_noise: 0.2
+  bc_epochs: 4
+  command: lunar-demo train --algo ppo --stages scene2,scene3 --timesteps 640000 --preset
+    fast --seed 4 --out runs/ppo-curriculum-6 --mode physics --promote-at 0.95 --window
     60 --new-map-every 10 --checkpoint-every 20000 --hp actor_lr=1e-4 --hp critic_lr=1e-4
-    --hp clip_range=0.1 --hp n_steps=512 --init assets/agents/ppo_scene1
+    --hp clip_range=0.1 --hp n_steps=512 --hp heading_gain=1 --init assets/agents/ppo_scene3
   device: auto
   torch_threads: 1
 preset:
@@ -45,6 +49,7 @@ preset:
   vf_coef: 0.5
   max_grad_norm: 0.5
   separate_networks: false
+  heading_gain: 1.0
 stages:
   scene2:
     name: scene2
@@ -246,9 +251,9 @@ stages:
     max_spawn_slope_deg: 12.0
     connected_task_slope_deg: 15.0
     new_map_every: 10
-git_revision: 19855fd-dirty
-command: lunar-demo train --algo ppo --stages scene2,scene3 --timesteps 560000 --preset
-  fast --seed 3 --out runs/ppo-curriculum-5 --mode physics --promote-at 0.95 --window
+git_revision: e8350a8
+command: lunar-demo train --algo ppo --stages scene2,scene3 --timesteps 640000 --preset
+  fast --seed 4 --out runs/ppo-curriculum-6 --mode physics --promote-at 0.95 --window
   60 --new-map-every 10 --checkpoint-every 20000 --hp actor_lr=1e-4 --hp critic_lr=1e-4
-  --hp clip_range=0.1 --hp n_steps=512 --init assets/agents/ppo_scene1
+  --hp clip_range=0.1 --hp n_steps=512 --hp heading_gain=1 --init assets/agents/ppo_scene3
 python: 3.11.7
