@@ -369,10 +369,11 @@ def clone_astar(model, spec: TrainSpec, pcfg, workers: int = 1,
         parts = [_collect_shard(*jobs[0])]
     else:
         import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
 
-        with ProcessPoolExecutor(workers, mp_context=mp.get_context("forkserver")) as pool:
-            parts = list(pool.map(_collect_shard, *zip(*jobs)))
+        # Pool's exit terminates the workers: after Ctrl-C they stop at once instead of
+        # finishing their shards (they ignore SIGINT themselves).
+        with mp.get_context("forkserver").Pool(workers) as pool:
+            parts = pool.starmap(_collect_shard, jobs)
     demos = merge_demonstrations(parts)
     del parts
     t_collect = time.perf_counter() - t0
@@ -458,6 +459,12 @@ def train(spec: TrainSpec, resume: bool = False, progress: Optional[Callable[[di
     (out / "tb").mkdir(exist_ok=True)
     atomic_write_text(out / "config.yaml", yaml.safe_dump(_resolved_config(spec, pcfg), sort_keys=False))
 
+    if threading.current_thread() is threading.main_thread():
+        # Ctrl-C must reach the trainer (cloning included). A process started in the
+        # background of a non-interactive shell (`cmd &` in a script, as CI runs)
+        # inherits SIGINT ignored, and Python then keeps SIG_IGN instead of installing its
+        # handler: `bash -c 'python -c "import signal; print(signal.getsignal(2))" &'` prints 1.
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     stage = spec.stages[state.stage_index]
     vec = make_vec_env(spec, stage, pcfg.n_envs)
     try:
@@ -489,12 +496,6 @@ def train(spec: TrainSpec, resume: bool = False, progress: Optional[Callable[[di
         t0 = time.perf_counter()
         steps0 = int(model.num_timesteps)
         interrupted = False
-        if threading.current_thread() is threading.main_thread():
-            # Ctrl-C must reach the learner. A process started in the background of a
-            # non-interactive shell (`cmd &` in a script, as CI runs) inherits SIGINT
-            # ignored, and Python then keeps SIG_IGN instead of installing its handler:
-            # `bash -c 'python -c "import signal; print(signal.getsignal(2))" &'` prints 1.
-            signal.signal(signal.SIGINT, signal.default_int_handler)
         try:
             model.learn(total_timesteps=spec.timesteps - state.timesteps, callback=cb,
                         reset_num_timesteps=not resume, tb_log_name="run", progress_bar=False)

@@ -325,8 +325,12 @@ def train(
             summary = run_train(spec, resume=resume is not None, progress=on_progress)
         except KeyboardInterrupt as exc:
             s = exc.args[0] if exc.args and isinstance(exc.args[0], dict) else {"out": spec.out}
-            _log(f"interrupted: saved {s.get('timesteps', '?')} steps to {s['out']}; "
-                 f"continue with `lunar-demo train --resume {s['out']}`")
+            if "timesteps" not in s:  # before learning began (e.g. while cloning A*): no checkpoint yet
+                _log(f"interrupted before training began: {s['out']} holds no checkpoint to resume; "
+                     "remove it and start the run again")
+            else:
+                _log(f"interrupted: saved {s['timesteps']} steps to {s['out']}; "
+                     f"continue with `lunar-demo train --resume {s['out']}`")
             raise SystemExit(130)
     bc = summary.get("behaviour_cloning")
     cloned = (f"cloned A* from {bc['episodes']} demonstrations ({bc['samples']} steps, final accuracy "

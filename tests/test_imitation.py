@@ -150,3 +150,31 @@ def test_runs_that_would_not_fit_in_memory_are_refused_before_anything_is_writte
                         *extra], capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert p.returncode == 2 and says in p.stderr and "--max-buffer-gb" in p.stderr and "Traceback" not in p.stderr
     assert not (tmp_path / "m").exists()
+
+
+def test_ctrl_c_while_cloning_exits_cleanly_and_says_there_is_nothing_to_resume(tmp_path):
+    import os
+    import signal
+    import time
+
+    out = tmp_path / "int"
+    p = subprocess.Popen([sys.executable, "-m", "app.cli", "train", "--stages", "scene1", "--small", "--timesteps", "0",
+                          "--n-envs", "2", "--out", str(out), "--bc-episodes", "2000", "--max-buffer-gb", "20"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+                         env={**os.environ, "COLUMNS": "200"})
+    try:
+        t_end = time.monotonic() + 120
+        seen = ""
+        while "collecting" not in seen:
+            assert time.monotonic() < t_end, seen
+            line = p.stderr.readline()
+            assert line or p.poll() is None, seen
+            seen += line
+        time.sleep(2.0)
+        p.send_signal(signal.SIGINT)
+        _, err = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 130, err
+    assert "no checkpoint to resume" in err and "Traceback" not in err
