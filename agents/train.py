@@ -92,20 +92,25 @@ def _stage_budget(spec: TrainSpec, index: int) -> int:
     return int(math.ceil(spec.timesteps / len(spec.stages)))
 
 
+def _worker_env(stage: str, mode: str, small: bool, overrides: dict[str, Any]):
+    """An env for a worker process (vec-env worker or demonstration collector)."""
+    # Workers ignore Ctrl-C: the trainer stops and closes them itself.
+    if threading.current_thread() is threading.main_thread():
+        try:
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+        except ValueError:
+            pass
+    import torch
+
+    torch.set_num_threads(1)  # workers only step the env; the learner owns the cores
+    from lunar_env.env import LunarRoverEnv
+
+    return LunarRoverEnv(stage, mode=mode, small=small, overrides=overrides or None)
+
+
 def _env_factory(stage: str, mode: str, small: bool, overrides: dict[str, Any], seed: int):
     def make():
-        # Workers ignore Ctrl-C: the trainer saves and closes them itself.
-        if threading.current_thread() is threading.main_thread():
-            try:
-                signal.signal(signal.SIGINT, signal.SIG_IGN)
-            except ValueError:
-                pass
-        import torch
-
-        torch.set_num_threads(1)  # env workers only step the env; the learner owns the cores
-        from lunar_env.env import LunarRoverEnv
-
-        env = LunarRoverEnv(stage, mode=mode, small=small, overrides=overrides or None)
+        env = _worker_env(stage, mode, small, overrides)
         env.reset(seed=seed)
         return env
 
@@ -268,11 +273,13 @@ def _check_memory(spec: TrainSpec, pcfg, resume: bool) -> None:
     Both hold whole observations in memory (about 26 kB each with the uint8 depth
     stack); the demonstrations' bound assumes every episode runs to the stage's T.
     """
-    from curricula import load_stage
+    clone = spec.bc_episodes > 0 and not resume
+    if spec.algo != "dqn" and not clone:
+        return
     from lunar_env.env import LunarRoverEnv
 
     env = LunarRoverEnv(spec.stages[0], mode=spec.mode, small=spec.small, overrides=spec.overrides or None)
-    per = transition_bytes(env.observation_space)
+    per, t = transition_bytes(env.observation_space), env.cfg.max_steps
     env.close()
     if spec.algo == "dqn":
         need = pcfg.buffer_size * per / 2**30
@@ -281,8 +288,7 @@ def _check_memory(spec: TrainSpec, pcfg, resume: bool) -> None:
                 f"DQN replay buffer of {pcfg.buffer_size} transitions needs {need:.1f} GB "
                 f"(> --max-buffer-gb {spec.max_buffer_gb}); lower buffer_size or raise the limit"
             )
-    if spec.bc_episodes > 0 and not resume:
-        t = load_stage(spec.stages[0], small=spec.small, overrides=spec.overrides or None).max_steps
+    if clone:
         need = spec.bc_episodes * t * (per / 2) / 2**30
         if need > spec.max_buffer_gb:
             raise TrainError(
@@ -325,19 +331,9 @@ def _init_from(model, spec: TrainSpec, vec) -> None:
 def _collect_shard(stage: str, mode: str, small: bool, overrides: dict[str, Any], cfg, seed: int,
                    first: int, count: int) -> dict[str, Any]:
     """One worker's share of the A* demonstrations (module level, so it pickles)."""
-    if threading.current_thread() is threading.main_thread():
-        try:
-            signal.signal(signal.SIGINT, signal.SIG_IGN)  # the trainer handles Ctrl-C
-        except ValueError:
-            pass
-    import torch
-
-    torch.set_num_threads(1)
-    from lunar_env.env import LunarRoverEnv
-
     from .imitation import collect_demonstrations
 
-    env = LunarRoverEnv(stage, mode=mode, small=small, overrides=overrides or None)
+    env = _worker_env(stage, mode, small, overrides)
     try:
         return collect_demonstrations(env, cfg, seed, first=first, count=count)
     finally:
@@ -354,8 +350,6 @@ def clone_astar(model, spec: TrainSpec, pcfg, workers: int = 1,
     """
     from .imitation import CloneConfig, clone_policy, merge_demonstrations
 
-    if spec.algo != "ppo":
-        raise TrainError(f"--bc-episodes clones A* into a PPO policy; {spec.algo} is not supported")
     cfg = CloneConfig(episodes=spec.bc_episodes, noise=spec.bc_noise, epochs=spec.bc_epochs, gamma=pcfg.gamma)
     stage = spec.stages[0]
     t0 = time.perf_counter()
@@ -444,6 +438,8 @@ def train(spec: TrainSpec, resume: bool = False, progress: Optional[Callable[[di
         load_stage(s, small=spec.small)  # unknown stages fail here, with the list of valid ones
     if spec.timesteps < (0 if spec.bc_episodes > 0 else 1):
         raise TrainError("--timesteps must be at least 1 (0 only with --bc-episodes: clone A* and stop)")
+    if spec.bc_episodes > 0 and spec.algo != "ppo":
+        raise TrainError(f"--bc-episodes clones A* into a PPO policy; {spec.algo} is not supported")
 
     import torch
 

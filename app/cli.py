@@ -289,8 +289,6 @@ def train(
             + (f" --bc-episodes {bc_episodes} --bc-noise {bc_noise} --bc-epochs {bc_epochs}" if bc_episodes else "")
             + (f" --max-buffer-gb {max_buffer_gb}" if max_buffer_gb != 4.0 else "")
         )
-        if bc_episodes and algo != "ppo":
-            raise UserError(f"--bc-episodes clones A* into a PPO policy; it does not apply to {algo}")
         spec = TrainSpec(
             algo=algo, stages=_split(stages), timesteps=timesteps, preset=preset, network=network, n_envs=n_envs,
             seed=seed, out=str(out), mode=mode, small=small, promote_at=promote_at, window=window,
