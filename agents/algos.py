@@ -42,6 +42,13 @@ class PPOPreset:
     max_grad_norm: float = 0.5  # [-] gradient clipping
     separate_networks: bool = True  # actor and critic have their own extractors (Algorithm 1)
     heading_gain: float = 1.0  # [-] input gain on the state's heading error (agents/networks.py)
+    # Beyond the paper (issue 10's ablations; the `paper` preset keeps both off):
+    # VecNormalize on rewards only: returns are scaled to unit variance for the critic,
+    # so its loss (and, with a shared extractor, its gradient through the CNN) does not
+    # swamp the policy's. Observations are not normalised, so a shipped policy needs no
+    # statistics to act.
+    normalize_reward: bool = False  # [-] scale rewards by a running std of the discounted return
+    ent_anneal: bool = False  # [-] entropy bonus falls linearly from ent_coef to 0 over the run
 
 
 @dataclass(frozen=True)

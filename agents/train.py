@@ -117,8 +117,11 @@ def _env_factory(stage: str, mode: str, small: bool, overrides: dict[str, Any], 
     return make
 
 
-def make_vec_env(spec: TrainSpec, stage: str, n_envs: int):
-    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
+def make_vec_env(spec: TrainSpec, stage: str, n_envs: int, normalize_reward: bool = False, gamma: float = 0.99):
+    """The training envs: ``n_envs`` workers (subprocesses when > 1), monitored, and with
+    ``normalize_reward`` wrapped in VecNormalize on rewards only (the learner sees
+    scaled rewards; the callback logs the original ones)."""
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor, VecNormalize
 
     ov = {"new_map_every": spec.new_map_every, **spec.overrides}
     fns = [_env_factory(stage, spec.mode, spec.small, ov, spec.seed + 1000 * i) for i in range(n_envs)]
@@ -131,7 +134,40 @@ def make_vec_env(spec: TrainSpec, stage: str, n_envs: int):
         vec = DummyVecEnv([lambda: LunarRoverEnv(stage, mode=spec.mode, small=spec.small, overrides=ov)])
     vec = VecMonitor(vec)
     vec.seed(spec.seed)
+    if normalize_reward:
+        vec = VecNormalize(vec, norm_obs=False, norm_reward=True, gamma=gamma)
     return vec
+
+
+def _vec_normalize(vec):
+    """The VecNormalize wrapper of a training vec env, or None."""
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    return vec if isinstance(vec, VecNormalize) else None
+
+
+def _save_reward_stats(vec, path: Path) -> None:
+    """VecNormalize's running return statistics, written atomically (for --resume)."""
+    norm = _vec_normalize(vec)
+    if norm is None:
+        return
+    import pickle
+
+    from .store import atomic_write_bytes
+
+    atomic_write_bytes(path, pickle.dumps({"ret_rms": norm.ret_rms, "returns": norm.returns}))
+
+
+def _load_reward_stats(vec, path: Path) -> None:
+    norm = _vec_normalize(vec)
+    if norm is None or not path.is_file():
+        return
+    import pickle
+
+    d = pickle.loads(path.read_bytes())
+    norm.ret_rms = d["ret_rms"]
+    if len(d["returns"]) == norm.num_envs:
+        norm.returns = d["returns"]
 
 
 class CurriculumCallback(BaseCallback):
@@ -168,6 +204,9 @@ class CurriculumCallback(BaseCallback):
 
     def _on_step(self) -> bool:
         infos, dones, rewards = self.locals["infos"], self.locals["dones"], self.locals["rewards"]
+        norm = _vec_normalize(self.training_env)
+        if norm is not None:  # log the env's rewards, not the learner's scaled ones
+            rewards = norm.get_original_reward()
         self.state.timesteps = int(self.model.num_timesteps)
         stage = self.spec.stages[self.state.stage_index]
         for i, (info, done) in enumerate(zip(infos, dones)):
@@ -193,6 +232,14 @@ class CurriculumCallback(BaseCallback):
         if self.stop is not None and self.stop.is_set():
             return False
         return True
+
+    def _on_rollout_end(self) -> None:
+        if getattr(self.preset_cfg, "ent_anneal", False):
+            # Linear decay of the entropy bonus to 0 at the run's last step (PPO reads
+            # ``ent_coef`` at each update).
+            left = max(0.0, 1.0 - self.state.timesteps / max(1, self.spec.timesteps))
+            self.model.ent_coef = float(self.preset_cfg.ent_coef) * left
+            self.logger.record("train/ent_coef", self.model.ent_coef)
 
     def _on_training_end(self) -> None:
         self._csv_file.flush()
@@ -249,6 +296,7 @@ class CurriculumCallback(BaseCallback):
         ck = self.out / "checkpoint"
         ck.mkdir(parents=True, exist_ok=True)
         atomic_save_model(self.model, ck / "model.zip")
+        _save_reward_stats(self.training_env, ck / "reward_stats.pkl")
         self.last_ckpt = self.state.timesteps
         self._csv_file.flush()
         write_state(self.out, self.state, extra_wall=time.perf_counter() - self.t_start)
@@ -302,8 +350,12 @@ def _check_init(spec: TrainSpec, pcfg) -> None:
     from .store import AgentError, read_agent_info
 
     info = read_agent_info(Path(spec.init))
+    # A shared extractor may seed separate ones (both start as copies of it: SB3 names
+    # the actor's and critic's extractors alike either way); separate ones cannot be merged.
+    parent_sep = info.get("preset", {}).get("separate_networks")
+    child_sep = getattr(pcfg, "separate_networks", None)
     if (info.get("algo"), info.get("network")) != (spec.algo, pcfg.network) or (
-        info.get("preset", {}).get("separate_networks") != getattr(pcfg, "separate_networks", None)
+        parent_sep != child_sep and not (parent_sep is False and child_sep is True)
     ):
         raise AgentError(
             f"--init {spec.init} is a {info.get('algo')} agent with the {info.get('network')} network "
@@ -462,11 +514,13 @@ def train(spec: TrainSpec, resume: bool = False, progress: Optional[Callable[[di
         # handler: `bash -c 'python -c "import signal; print(signal.getsignal(2))" &'` prints 1.
         signal.signal(signal.SIGINT, signal.default_int_handler)
     stage = spec.stages[state.stage_index]
-    vec = make_vec_env(spec, stage, pcfg.n_envs)
+    vec = make_vec_env(spec, stage, pcfg.n_envs, normalize_reward=bool(getattr(pcfg, "normalize_reward", False)),
+                       gamma=float(getattr(pcfg, "gamma", 0.99)))
     try:
         if resume:
             model = ALGO_CLASSES[spec.algo].load(out / "checkpoint" / "model.zip", env=vec, device=spec.device,
                                                  tensorboard_log=str(out / "tb"))
+            _load_reward_stats(vec, out / "checkpoint" / "reward_stats.pkl")
         else:
             model = make_model(spec.algo, pcfg, vec, spec.seed, tensorboard_log=str(out / "tb"), device=spec.device)
             if spec.init:
@@ -506,6 +560,7 @@ def train(spec: TrainSpec, resume: bool = False, progress: Optional[Callable[[di
         ck = out / "checkpoint"
         ck.mkdir(exist_ok=True)
         atomic_save_model(model, ck / "model.zip")
+        _save_reward_stats(vec, ck / "reward_stats.pkl")
         write_state(out, state)
         last = spec.stages[state.stage_index]
         cb.save_policy_snapshot(out / f"after_{last}", last)

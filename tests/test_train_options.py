@@ -1,0 +1,83 @@
+"""Training options beyond the paper (issue 10's ablations), each at a tiny budget."""
+
+from __future__ import annotations
+
+import csv
+import json
+import pickle
+import threading
+
+import pytest
+import torch as th
+
+from agents.algos import ALGO_CLASSES
+from agents.store import AgentError
+from agents.train import TrainSpec, train
+
+
+def _spec(tmp_path, name, **kw):
+    base = dict(algo="ppo", stages=["scene1"], timesteps=256, preset="fast", n_envs=1, seed=3,
+                out=str(tmp_path / name), small=True, checkpoint_every=10_000)
+    base.update(kw)
+    return TrainSpec(**base)
+
+
+def _returns(folder):
+    with open(folder / "episodes.csv") as f:
+        return [float(r["return"]) for r in csv.DictReader(f)]
+
+
+def test_reward_normalisation_logs_the_original_rewards_and_keeps_its_statistics(tmp_path):
+    # One rollout (n_steps 256 = the budget): both runs act with the same untrained
+    # policy, so their episodes are the same and the log must show the env's rewards.
+    train(_spec(tmp_path, "plain"))
+    train(_spec(tmp_path, "norm", hyper={"normalize_reward": True}))
+    plain, norm = _returns(tmp_path / "plain"), _returns(tmp_path / "norm")
+    assert plain and norm == pytest.approx(plain)
+    stats = pickle.loads((tmp_path / "norm" / "checkpoint" / "reward_stats.pkl").read_bytes())
+    assert stats["ret_rms"].count > 200
+    assert not (tmp_path / "plain" / "checkpoint" / "reward_stats.pkl").exists()
+
+
+def test_reward_statistics_survive_a_resume(tmp_path):
+    stop = threading.Event()
+    spec = _spec(tmp_path, "r", timesteps=768, hyper={"normalize_reward": True})
+    train(spec, progress=lambda d: stop.set() if d["timesteps"] >= 300 else None, stop=stop)
+    first = json.loads((tmp_path / "r" / "progress.json").read_text())["timesteps"]
+    before = pickle.loads((tmp_path / "r" / "checkpoint" / "reward_stats.pkl").read_bytes())["ret_rms"].count
+    assert before == pytest.approx(first, abs=1)  # one return update per step
+    s = train(TrainSpec(out=str(tmp_path / "r")), resume=True)
+    after = pickle.loads((tmp_path / "r" / "checkpoint" / "reward_stats.pkl").read_bytes())["ret_rms"].count
+    # the resumed run went on from the saved statistics, not from scratch
+    assert s["done"] and after == pytest.approx(before + s["timesteps"] - first, abs=1)
+
+
+def test_entropy_bonus_anneals_to_zero(tmp_path):
+    train(_spec(tmp_path, "e", timesteps=768, hyper={"ent_coef": 0.05, "ent_anneal": True}))
+    model = ALGO_CLASSES["ppo"].load(tmp_path / "e" / "checkpoint" / "model.zip", device="cpu")
+    assert model.ent_coef == pytest.approx(0.0, abs=1e-9)
+    train(_spec(tmp_path, "k", timesteps=768, hyper={"ent_coef": 0.05}))
+    model = ALGO_CLASSES["ppo"].load(tmp_path / "k" / "checkpoint" / "model.zip", device="cpu")
+    assert model.ent_coef == pytest.approx(0.05)
+
+
+def test_a_shared_extractor_seeds_separate_actor_and_critic_extractors(tmp_path):
+    train(_spec(tmp_path, "shared", timesteps=64))  # the fast preset shares one extractor
+    parent = th.load(tmp_path / "shared" / "policy.pt")
+    spec = _spec(tmp_path, "sep", timesteps=2, init=str(tmp_path / "shared"),
+                 hyper={"separate_networks": True, "n_steps": 2, "batch_size": 2, "n_epochs": 1})
+    train(spec)
+    from agents.store import load_policy
+    from lunar_env.env import LunarRoverEnv
+
+    env = LunarRoverEnv("scene1", small=True)
+    child = load_policy(tmp_path / "sep", env.observation_space, env.action_space).model.policy
+    assert child.vf_features_extractor is not child.pi_features_extractor
+    # one update of one sample moved the weights a little; both started from the parent's
+    k = "depth.fc.0.weight"
+    for fx in (child.pi_features_extractor, child.vf_features_extractor):
+        assert th.allclose(fx.state_dict()[k], parent["features_extractor." + k], atol=1e-2)
+    # the other way round cannot work: two extractors do not merge into one
+    train(_spec(tmp_path, "sep2", timesteps=64, hyper={"separate_networks": True}))
+    with pytest.raises(AgentError, match="same algorithm, network and preset"):
+        train(_spec(tmp_path, "bad", timesteps=64, init=str(tmp_path / "sep2")))
