@@ -57,6 +57,31 @@ class RockConfig:
 
 
 @dataclass(frozen=True)
+class CourseConfig:
+    """A hazard course: fresh craters and rocks placed on and near a straight start-goal line.
+
+    The line runs through the map centre, from (-length_m/2, 0) to (+length_m/2, 0)
+    turned by a random heading. Lateral offsets are drawn centred on the line, and
+    odd map seeds hold the mirror image (left and right swapped) of the layout of the
+    even seed before them, so hazards lie on either side in equal measure.
+    """
+
+    length_m: float = 0.0  # [m] start-goal line length (0 = no course); equals goal_distance_m for task "line"
+    rotate: bool = True  # turn the course by a random heading per map (False: start at -x, goal at +x)
+    end_clearance_m: float = 3.0  # [m] no hazard reaches within this of either end of the line
+    on_line_fraction: float = 0.3  # [-] share of hazards centred exactly on the line
+    craters: int = 0  # [-] craters placed along the line (fresh: no degradation)
+    crater_d_min: float = 2.0  # [m] smallest course crater diameter (uniform in [min, max])
+    crater_d_max: float = 6.0  # [m] largest course crater diameter
+    crater_offset_sd: float = 0.6  # [R] lateral offset of a crater centre, normal with this sd in crater radii
+    crater_gap_m: float = 2.0  # [m] least rim-to-rim gap between course craters (isolated, a way between)
+    rocks: int = 0  # [-] rocks placed along the line (outside the course craters)
+    rock_d_min: float = 0.5  # [m] smallest course rock diameter (uniform in [min, max])
+    rock_d_max: float = 1.2  # [m] largest course rock diameter
+    rock_offset_sd_m: float = 0.6  # [m] lateral offset of a rock centre, normal with this sd
+
+
+@dataclass(frozen=True)
 class TerrainConfig:
     """How a stage's height map is made: procedurally, or from a real DEM."""
 
@@ -73,6 +98,7 @@ class TerrainConfig:
     relief_wavelength_m: float = 200.0  # [m] typical wavelength of that relief
     craters: CraterConfig = field(default_factory=CraterConfig)
     rocks: RockConfig = field(default_factory=RockConfig)
+    course: CourseConfig = field(default_factory=CourseConfig)  # hazards on a start-goal line (procedural maps)
     # Real DEM: read from this file; when it is empty or absent, a procedural map with
     # the same recipe is made instead and labelled as procedural.
     dem_path: str = ""  # GeoTIFF / PDS3 .IMG / ISIS3 .cub / .npy path, or a file name in the DEM cache
@@ -169,8 +195,12 @@ class EnvConfig:
     rover: RoverConfig = field(default_factory=RoverConfig)
     lidar: LidarConfig = field(default_factory=LidarConfig)
     depth: DepthConfig = field(default_factory=DepthConfig)
+    # "random": start near the map origin, goal in a random direction (paper §5.1);
+    # "line": start near one end of the terrain's hazard course, goal at the other end
+    # (which end is drawn per reset).
+    task: str = "random"
     goal_distance_m: float = 20.0  # [m] start-goal distance (paper §5.1)
-    start_radius_m: float = 5.0  # [m] start within this radius of the map origin
+    start_radius_m: float = 5.0  # [m] start within this radius of the map origin (task "line": of the course's start end)
     # The paper does not give the start heading. Scene 1 allows T = 100 steps (20 s at
     # 1 m/s) for a 20 m goal, so a rover facing away could never arrive: start facing
     # the goal, give or take this much (180 = any heading).
@@ -270,4 +300,38 @@ def validate(cfg: EnvConfig) -> EnvConfig:
         raise ConfigError(f"max_steps must be at least 1, got {cfg.max_steps}")
     if cfg.goal_distance_m <= 0:
         raise ConfigError(f"goal_distance_m must be positive, got {cfg.goal_distance_m}")
+    if cfg.task not in ("random", "line"):
+        raise ConfigError(f"task must be 'random' or 'line', got {cfg.task!r}")
+    _validate_course(cfg)
     return cfg
+
+
+def _validate_course(cfg: EnvConfig) -> None:
+    c = cfg.terrain.course
+    if c.length_m < 0 or c.craters < 0 or c.rocks < 0:
+        raise ConfigError(
+            f"terrain.course length_m, craters and rocks must be ≥ 0, got {c.length_m}, {c.craters}, {c.rocks}"
+        )
+    if c.craters and not 0 < c.crater_d_min <= c.crater_d_max:
+        raise ConfigError(
+            f"terrain.course needs 0 < crater_d_min ≤ crater_d_max, got {c.crater_d_min} and {c.crater_d_max}"
+        )
+    if c.rocks and not 0 < c.rock_d_min <= c.rock_d_max:
+        raise ConfigError(f"terrain.course needs 0 < rock_d_min ≤ rock_d_max, got {c.rock_d_min} and {c.rock_d_max}")
+    if not 0.0 <= c.on_line_fraction <= 1.0:
+        raise ConfigError(f"terrain.course.on_line_fraction must be in [0, 1], got {c.on_line_fraction}")
+    if cfg.task != "line":
+        return
+    if abs(c.length_m - cfg.goal_distance_m) > 1e-6:
+        raise ConfigError(
+            f"task 'line' drives the terrain's course, so terrain.course.length_m ({c.length_m:g} m) "
+            f"must equal goal_distance_m ({cfg.goal_distance_m:g} m); set both"
+        )
+    # Any heading: the line's ends, the start disc and the margin must lie in the map's inscribed circle.
+    need = c.length_m / 2 + cfg.start_radius_m + cfg.map_margin_m
+    if need > cfg.terrain.size_m / 2:
+        raise ConfigError(
+            f"the {c.length_m:g} m course does not fit a {cfg.terrain.size_m:g} m map at any heading "
+            f"(needs terrain.size_m ≥ {2 * need:g} m with start_radius_m {cfg.start_radius_m:g} and "
+            f"map_margin_m {cfg.map_margin_m:g}); raise terrain.size_m or shorten the course"
+        )
