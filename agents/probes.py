@@ -1,0 +1,60 @@
+"""Causal probes of what a trained policy uses: feed it a sensor with its content removed.
+
+``flatdepth+AGENT`` drives ``AGENT`` with every depth frame replaced by the frame the
+camera sees on flat ground from the same mount. If success on hazard-crossing tasks
+falls to about the `straight` driver's, the policy steers round hazards by what its
+camera shows; if it does not fall, the camera is not what it uses (issue 10's check).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+
+def flat_ground_depth(env) -> np.ndarray:
+    """The uint8 depth frame ``env``'s camera sees standing level on flat ground.
+
+    Traced by a kinematic twin of ``env`` (same sensors and rover) on a flat map, so
+    mount, tilt, field of view and encoding are exactly the env's.
+    """
+    import dataclasses
+
+    from lunar_env.env import LunarRoverEnv
+    from lunar_env.terrain import flat
+
+    cfg = dataclasses.replace(env.cfg, mode="kinematic", connected_task_slope_deg=0.0)
+    size = max(2.0 * (cfg.goal_distance_m + cfg.start_radius_m + cfg.map_margin_m) + 4.0, 30.0)
+    twin = LunarRoverEnv(config=cfg, heightmap=flat(size, 0.25))
+    try:
+        obs, _ = twin.reset(seed=0, options={"start": (0.0, 0.0, 0.0), "goal": (5.0, 0.0)})
+        return obs["depth"][0].copy()
+    finally:
+        twin.close()
+
+
+class FlatDepthAgent:
+    """Wraps an agent so that it sees only flat-ground depth frames (the lidar and state are kept)."""
+
+    def __init__(self, inner: Any, name: str | None = None) -> None:
+        self.inner = inner
+        self.name = name or f"flatdepth+{getattr(inner, 'name', 'agent')}"
+        self.greedy = getattr(inner, "greedy", None)
+        self._frame: np.ndarray | None = None
+        self._key: Any = None
+
+    def reset(self, env, seed: int | None = None) -> None:
+        key = (env.cfg.depth, env.cfg.rover)
+        if self._frame is None or key != self._key:
+            self._frame, self._key = flat_ground_depth(env), key
+        self.inner.reset(env, seed)
+
+    def act(self, obs: dict, env=None) -> int:
+        assert self._frame is not None, "call reset() first"
+        obs = {**obs, "depth": np.broadcast_to(self._frame, obs["depth"].shape).copy()}
+        return int(self.inner.act(obs, env))
+
+    @property
+    def path_xy(self):
+        return getattr(self.inner, "path_xy", None)

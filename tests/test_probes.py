@@ -1,0 +1,46 @@
+"""Causal probes: the flat-ground depth frame and the agent wrapper that feeds it."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from agents.probes import FlatDepthAgent, flat_ground_depth
+from lunar_env.env import LunarRoverEnv
+from lunar_env.terrain import flat
+
+
+class _Recorder:
+    name = "rec"
+
+    def reset(self, env, seed=None):
+        self.seen = []
+
+    def act(self, obs, env=None):
+        self.seen.append(obs)
+        return 2
+
+
+def test_flat_frame_is_what_the_camera_sees_on_flat_ground_anywhere():
+    env = LunarRoverEnv("scene1", small=True, heightmap=flat(40.0, 0.25))
+    frame = flat_ground_depth(env)
+    obs, _ = env.reset(seed=1, options={"start": (3.0, -2.0, 1.1), "goal": (10.0, 5.0)})
+    assert np.array_equal(obs["depth"][0], frame)
+    # it sees ground below the horizon and sky above it
+    assert (frame[-1] < 255).all() and (frame[0] == 255).all()
+    env.close()
+
+
+def test_wrapper_replaces_depth_only():
+    env = LunarRoverEnv("scene2", small=True, mode="kinematic")
+    inner = _Recorder()
+    agent = FlatDepthAgent(inner)
+    obs, _ = env.reset(seed=3)
+    agent.reset(env, 3)
+    frame = flat_ground_depth(env)
+    for _ in range(5):
+        a = agent.act(obs, env)
+        last = inner.seen[-1]
+        assert np.array_equal(last["lidar"], obs["lidar"]) and np.array_equal(last["state"], obs["state"])
+        assert last["depth"].shape == obs["depth"].shape and (last["depth"] == frame).all()
+        obs, *_ = env.step(a)
+    env.close()
