@@ -16,7 +16,9 @@ import yaml
 from lunar_env.config import ConfigError, EnvConfig, merge_overrides, validate
 
 #: Training stages in curriculum order, then the generalisation test scenes (Figure 10).
-TRAIN_STAGES = ("scene1", "scene2", "scene3")
+#: ``hazards`` (not in the paper) teaches swerving round isolated craters and rocks
+#: before scene2's cluttered ground.
+TRAIN_STAGES = ("scene1", "hazards", "scene2", "scene3")
 TEST_STAGES = ("test1", "test2", "test3", "test4", "test5")
 STAGES = TRAIN_STAGES + TEST_STAGES
 
@@ -73,8 +75,8 @@ def load_stage(
     """The resolved configuration of a shipped stage.
 
     Args:
-        name: a stage key (``scene1`` … ``scene3``, ``test1`` … ``test5``), or a path to a
-            YAML file of overrides.
+        name: a stage key (``scene1``, ``hazards``, ``scene2``, ``scene3``, ``test1`` …
+            ``test5``), or a path to a YAML file of overrides.
         small: return the stage's small variant.
         overrides: further nested overrides, e.g. ``{"reward": {"alpha_s": 0.0}}``.
 

@@ -67,7 +67,11 @@ class LunarRoverEnv(gym.Env):
     ``start_yaw_jitter_deg`` (uniform); both on ground gentler
     than ``max_spawn_slope_deg`` and ``map_margin_m`` inside the map, and connected by
     ground gentler than ``connected_task_slope_deg`` (no start inside a crater, no goal
-    walled off; draws are repeated until one fits). ``reset(options=
+    walled off; draws are repeated until one fits). With ``task: line`` (the
+    ``hazards`` stage) the start is instead within ``start_radius_m`` of one end of the
+    terrain's hazard course (:func:`lunar_env.procedural.hazard_course`; which end is
+    drawn per reset) and the goal at the other end, with the same heading jitter and
+    checks. ``reset(options=
     {"start": (x, y, yaw), "goal": (x, y)})`` fixes them; ``{"map_seed": s}`` draws a
     new map. A procedural map with no gentle ground near its centre (the centre in a
     crater) or no connected task is replaced by the next seed; ``env.map_seed`` says
@@ -84,7 +88,8 @@ class LunarRoverEnv(gym.Env):
     ``map_seed`` (fix the procedural map), ``render_mode`` ("rgb_array").
 
     ## Version History
-    - v0: first release.
+    - v0: first release; later, ``task: line`` for the ``hazards`` stage (spaces, reward,
+      step and every other stage's maps and tasks unchanged).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 5}
@@ -307,6 +312,8 @@ class LunarRoverEnv(gym.Env):
         return bool(r != 0 and r == self._regions[j1, i1])
 
     def _sample_task(self) -> tuple[np.ndarray, np.ndarray]:
+        if self.cfg.task == "line":
+            return self._sample_line_task()
         rng = self.np_random
         cfg = self.cfg
         jitter = math.radians(cfg.start_yaw_jitter_deg)
@@ -341,6 +348,47 @@ class LunarRoverEnv(gym.Env):
             f"{cfg.goal_distance_m:g} m away on ground gentler than {cfg.max_spawn_slope_deg:g}° "
             f"in 2000 tries on this map ({self.hm.provenance.describe() if self.hm else '?'}); "
             "raise max_spawn_slope_deg or use a gentler map"
+        )
+
+    def _sample_line_task(self) -> tuple[np.ndarray, np.ndarray]:
+        """Task "line": start near one end of the map's hazard course, goal at the other end."""
+        from .procedural import hazard_course
+
+        rng = self.np_random
+        cfg = self.cfg
+        hm = self.hm
+        assert hm is not None
+        course = hazard_course(cfg.terrain, hm.provenance.seed)
+        if course is None:  # validate() refuses this; only a config made without it gets here
+            raise ConfigError("task 'line' needs terrain.course.length_m > 0 (equal to goal_distance_m)")
+        a, b = np.array(course.start), np.array(course.goal)
+        # Either way along the line: driven backwards, the course's left is the rover's right.
+        if rng.uniform() < 0.5:
+            a, b = b, a
+        gx, gy = float(b[0]), float(b[1])
+        jitter = math.radians(cfg.start_yaw_jitter_deg)
+        fallback = None
+        if self._spawn_ok(gx, gy):
+            for _ in range(200):
+                r = cfg.start_radius_m * math.sqrt(rng.uniform())
+                t = rng.uniform(-math.pi, math.pi)
+                sx, sy = float(a[0]) + r * math.cos(t), float(a[1]) + r * math.sin(t)
+                if not self._spawn_ok(sx, sy):
+                    continue
+                bearing = math.atan2(gy - sy, gx - sx)
+                yaw = (bearing + rng.uniform(-jitter, jitter) + math.pi) % (2 * math.pi) - math.pi
+                if self._connected(sx, sy, gx, gy):
+                    self.task_connected = True
+                    return np.array([sx, sy, yaw]), np.array([gx, gy])
+                if fallback is None:
+                    fallback = (np.array([sx, sy, yaw]), np.array([gx, gy]))
+        if fallback is not None:
+            self.task_connected = False
+            return fallback
+        raise TerrainError(
+            f"could not place a start within {cfg.start_radius_m:g} m of the course's end and its goal "
+            f"on ground gentler than {cfg.max_spawn_slope_deg:g}° on this map "
+            f"({hm.provenance.describe()}); raise max_spawn_slope_deg or terrain.course.end_clearance_m"
         )
 
     def reset(self, *, seed: Optional[int] = None, options: Optional[Mapping[str, Any]] = None):

@@ -18,6 +18,11 @@ Layers, in the order they are laid down, and the law behind each default:
 4. Rocks from the rock SFD N(>D) = density_scale·k·D^-b (k = 0.0003, b = 2.482, the
    power law in :class:`~lunar_env.config.RockConfig`), baked in as half-ellipsoids.
 
+A recipe may also hold a hazard course (:class:`~lunar_env.config.CourseConfig`,
+:func:`hazard_course`): fresh craters stamped with the crater layer and rocks with
+the rock layer, placed on and near a straight start-goal line through the map
+centre, for a task that must swerve round them (the ``hazards`` stage).
+
 Randomness: one :class:`numpy.random.SeedSequence` per map, spawned into one
 independent stream per layer, so the same seed always gives the same map, and
 switching one layer off (say ``rocks.density_scale = 0``) leaves the other layers'
@@ -33,10 +38,11 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.fft
 
-from .config import CraterConfig, RockConfig, TerrainConfig
+from .config import CourseConfig, CraterConfig, RockConfig, TerrainConfig
 from .terrain import HeightMap, Provenance, TerrainError, check_memory
 
 __all__ = [
+    "Course",
     "Craters",
     "Rocks",
     "add_detail",
@@ -46,6 +52,7 @@ __all__ = [
     "expected_count",
     "fbm",
     "generate",
+    "hazard_course",
     "relief",
     "sample_power_law",
     "stamp_crater",
@@ -67,6 +74,15 @@ _MAX_OBJECTS = 2_000_000
 # Layer streams of the seed's SeedSequence, fixed so each layer's draws never depend
 # on the others' settings.
 _STREAM_RELIEF, _STREAM_FBM, _STREAM_CRATERS, _STREAM_ROCKS = range(4)
+# The hazard course's stream: a fifth child of the SeedSequence (of seed // 2, so that a
+# seed pair shares one layout), split into heading, crater and rock sub-streams.
+_STREAM_COURSE = 4
+_COURSE_HEADING, _COURSE_CRATERS, _COURSE_ROCKS = range(3)
+# Rejection sampling of a course hazard's position gives up after this many tries (the
+# hazard is then left out: a crowded course keeps fewer, still isolated, hazards).
+_COURSE_TRIES = 50
+# [m] least clearance between a course rock and a course crater's rim or another rock.
+_COURSE_ROCK_CLEARANCE = 0.5
 
 
 # ---------------------------------------------------------------------------- SFD
@@ -444,6 +460,128 @@ def stamp_rocks(heights: np.ndarray, cell: float, origin: tuple[float, float], r
     return int(touched.sum())
 
 
+# -------------------------------------------------------------------- the course
+@dataclass(frozen=True)
+class Course:
+    """A hazard course: a straight start-goal line and the craters and rocks on and near it."""
+
+    start: tuple[float, float]  # [m] map-frame start end of the line
+    goal: tuple[float, float]  # [m] map-frame goal end of the line
+    heading: float  # [rad] direction from start to goal
+    mirrored: bool  # the layout of seed - 1 with left and right swapped (odd seeds)
+    craters: Craters  # map frame, fresh (degradation 0)
+    rocks: Rocks  # map frame
+
+    def lateral(self, x: np.ndarray | float, y: np.ndarray | float) -> np.ndarray:
+        """Signed distance [m] of points from the line, left of the start→goal direction positive."""
+        c, s = math.cos(self.heading), math.sin(self.heading)
+        return -(np.asarray(x) - self.start[0]) * s + (np.asarray(y) - self.start[1]) * c
+
+    def along(self, x: np.ndarray | float, y: np.ndarray | float) -> np.ndarray:
+        """Distance [m] of points along the line from its midpoint (start −L/2, goal +L/2)."""
+        c, s = math.cos(self.heading), math.sin(self.heading)
+        mx, my = 0.5 * (self.start[0] + self.goal[0]), 0.5 * (self.start[1] + self.goal[1])
+        return (np.asarray(x) - mx) * c + (np.asarray(y) - my) * s
+
+
+def _offset(rng: np.random.Generator, on_line: float, sd: float) -> float:
+    """A lateral offset centred on the line: exactly 0 with probability ``on_line``, else N(0, sd)."""
+    exact = rng.random() < on_line
+    v = rng.normal(0.0, sd)  # drawn either way: one draw pattern whatever the outcome
+    return 0.0 if exact else float(v)
+
+
+def hazard_course(cfg: TerrainConfig, seed: int | None) -> Course | None:
+    """The hazard course of recipe ``cfg`` on map seed ``seed`` (None when it has none).
+
+    In the course frame (u along the line from −L/2 at the start to +L/2 at the
+    goal, v to its left), every hazard keeps ``end_clearance_m`` from both ends, so
+    start and goal sit on open ground. Craters (diameter uniform in [crater_d_min,
+    crater_d_max], fresh: the :class:`~lunar_env.config.CraterConfig` depth/diameter
+    and rim ratio with no degradation) are placed one by one, their centres at a
+    uniform u and an offset v = 0 (share ``on_line_fraction``) or N(0, crater_offset_sd·R),
+    at least ``crater_gap_m`` rim to rim from each other, so each stands alone and
+    leaves a way between. Rocks follow, the same way, outside the craters. A hazard
+    that finds no room in a few tries is left out.
+
+    Mirroring: the layout is drawn from seed // 2, and an odd seed negates every v,
+    so seeds 2k and 2k + 1 hold the same hazards on opposite sides of the line and
+    no policy can do well by favouring one side. The course (heading included) is
+    then turned by a heading drawn per seed pair (``rotate``) about the map centre.
+
+    Args:
+        cfg: the terrain recipe; its ``course`` says what to place.
+        seed: the map seed, or None (a map of unknown seed: the unturned line, no hazards).
+
+    Returns:
+        The course in the map frame, or None if ``cfg.course.length_m`` is 0.
+    """
+    c: CourseConfig = cfg.course
+    if c.length_m <= 0:
+        return None
+    if seed is None:
+        return _course(c, 0.0, False, np.zeros((0, 6)), np.zeros((0, 3)), cfg)
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise TerrainError(f"terrain seed must be a non-negative integer, got {seed!r}")
+    root = np.random.SeedSequence(int(seed) // 2, spawn_key=(_STREAM_COURSE,))
+    rng_heading, rng_craters, rng_rocks = (np.random.default_rng(s) for s in root.spawn(3))
+    heading = float(rng_heading.uniform(-math.pi, math.pi)) if c.rotate else 0.0
+    half = 0.5 * c.length_m
+    lo, hi = -half + c.end_clearance_m, half - c.end_clearance_m
+
+    cc = cfg.craters
+    placed: list[tuple[float, float, float, float, float]] = []  # u, v, D, depth, rim
+    for _ in range(c.craters):
+        d = float(rng_craters.uniform(c.crater_d_min, c.crater_d_max))
+        # Fresh rover-scale craters: d/D ≈ 0.10-0.13 (Stopar et al. 2017), rim 0.036·D (Pike 1977).
+        depth = max(cc.depth_ratio + float(rng_craters.uniform(-cc.depth_ratio_jitter, cc.depth_ratio_jitter)), 0.0) * d
+        rim = cc.rim_ratio * d
+        r = 0.5 * d
+        for _ in range(_COURSE_TRIES if hi - r > lo + r else 0):  # none fits a course this short
+            u = float(rng_craters.uniform(lo + r, hi - r))
+            v = _offset(rng_craters, c.on_line_fraction, c.crater_offset_sd * r)
+            if all(math.hypot(u - q[0], v - q[1]) >= r + 0.5 * q[2] + c.crater_gap_m for q in placed):
+                placed.append((u, v, d, depth, rim))
+                break
+    stones: list[tuple[float, float, float]] = []  # u, v, D
+    for _ in range(c.rocks):
+        d = float(rng_rocks.uniform(c.rock_d_min, c.rock_d_max))
+        r = 0.5 * d
+        for _ in range(_COURSE_TRIES if hi - r > lo + r else 0):
+            u = float(rng_rocks.uniform(lo + r, hi - r))
+            v = _offset(rng_rocks, c.on_line_fraction, c.rock_offset_sd_m)
+            others = [(q[0], q[1], q[2]) for q in placed] + stones
+            if all(math.hypot(u - q[0], v - q[1]) >= r + 0.5 * q[2] + _COURSE_ROCK_CLEARANCE for q in others):
+                stones.append((u, v, d))
+                break
+    mirrored = int(seed) % 2 == 1
+    crater_rows = np.array([(u, v, d, dep, rim, 0.0) for u, v, d, dep, rim in placed]).reshape(-1, 6)
+    rock_rows = np.array(stones).reshape(-1, 3)
+    if mirrored:
+        crater_rows[:, 1] *= -1.0
+        rock_rows[:, 1] *= -1.0
+    return _course(c, heading, mirrored, crater_rows, rock_rows, cfg)
+
+
+def _course(c: CourseConfig, heading: float, mirrored: bool, crater_rows: np.ndarray,
+            rock_rows: np.ndarray, cfg: TerrainConfig) -> Course:
+    """Turn course-frame (u, v) hazards into a map-frame :class:`Course`."""
+    cs, sn = math.cos(heading), math.sin(heading)
+
+    def to_map(u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return cs * u - sn * v, sn * u + cs * v
+
+    half = 0.5 * c.length_m
+    cx, cy = to_map(crater_rows[:, 0], crater_rows[:, 1])
+    n = len(crater_rows)
+    craters = Craters(cx, cy, crater_rows[:, 2].copy(), crater_rows[:, 3].copy(), crater_rows[:, 4].copy(),
+                      np.zeros(n), np.zeros(n))
+    rx, ry = to_map(rock_rows[:, 0], rock_rows[:, 1])
+    rocks = Rocks(rx, ry, rock_rows[:, 2].copy(), cfg.rocks.height_ratio * rock_rows[:, 2])
+    return Course(start=(-half * cs, -half * sn), goal=(half * cs, half * sn), heading=heading,
+                  mirrored=mirrored, craters=craters, rocks=rocks)
+
+
 # ------------------------------------------------------------------ noise layers
 def _spectral_field(rng: np.random.Generator, n: int, cell: float, amplitude_of_k) -> np.ndarray:
     """A real (n, n) Gaussian random field with radial amplitude spectrum ``amplitude_of_k``.
@@ -582,6 +720,15 @@ def _rock_note(cfg: RockConfig, n: int) -> str:
     )
 
 
+def _course_note(c: CourseConfig, course: Course, counts: dict[str, int]) -> str:
+    return (
+        f"hazard course: {c.length_m:g} m line at heading {math.degrees(course.heading):.0f}°"
+        f"{' (mirrored)' if course.mirrored else ''}, {counts['course_craters']} fresh craters "
+        f"D {c.crater_d_min:g}-{c.crater_d_max:g} m, {counts['course_rocks']} rocks "
+        f"D {c.rock_d_min:g}-{c.rock_d_max:g} m"
+    )
+
+
 def _fbm_note(cfg: TerrainConfig, max_wavelength: float) -> str:
     return f"fBm: σ {cfg.fbm_amplitude_m:g} m, H {cfg.hurst:g}, λ ≤ {max_wavelength:g} m"
 
@@ -628,6 +775,13 @@ def generate(cfg: TerrainConfig, seed: int) -> HeightMap:
         n_craters = stamp_craters(h, cfg.cell_m, origin, craters, c)
         notes.append(_crater_note(c, c.d_max, n_craters))
 
+    # The course's craters are the youngest (fresh): stamped over the crater field,
+    # under the fBm like every resolved crater.
+    course = hazard_course(cfg, seed)
+    counts: dict[str, int] = {}
+    if course is not None:
+        counts["course_craters"] = stamp_craters(h, cfg.cell_m, origin, course.craters, c)
+
     if cfg.fbm_amplitude_m > 0:
         h += fbm(rngs[_STREAM_FBM], (n, n), cfg.cell_m, cfg.fbm_amplitude_m, cfg.hurst,
                  cfg.fbm_max_wavelength_m, cfg.memory_budget_mb)
@@ -639,6 +793,9 @@ def generate(cfg: TerrainConfig, seed: int) -> HeightMap:
         rocks = draw_rocks(r, rngs[_STREAM_ROCKS], extent)
         n_rocks = stamp_rocks(h, cfg.cell_m, origin, rocks)
         notes.append(_rock_note(r, n_rocks))
+    if course is not None:
+        counts["course_rocks"] = stamp_rocks(h, cfg.cell_m, origin, course.rocks)
+        notes.append(_course_note(cfg.course, course, counts))
 
     prov = Provenance(
         source="procedural",
@@ -646,7 +803,8 @@ def generate(cfg: TerrainConfig, seed: int) -> HeightMap:
         resolution_m=cfg.cell_m,
         seed=int(seed),
         notes=tuple(notes),
-        counts={"craters": n_craters, "rocks": n_rocks},
+        counts={"craters": n_craters + counts.get("course_craters", 0),
+                "rocks": n_rocks + counts.get("course_rocks", 0), **counts},
     )
     return HeightMap(h, cfg.cell_m, origin, prov)
 

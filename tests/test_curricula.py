@@ -59,7 +59,7 @@ def test_overrides_merge_nested():
 
 
 def test_unknown_stage_lists_valid_ones():
-    with pytest.raises(ConfigError, match=r"unknown stage 'scene9'.*scene1, scene2, scene3, test1"):
+    with pytest.raises(ConfigError, match=r"unknown stage 'scene9'.*scene1, hazards, scene2, scene3, test1"):
         load_stage("scene9")
 
 

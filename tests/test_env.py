@@ -258,7 +258,9 @@ def test_render_and_snapshot():
     assert isinstance(snap["reward_terms"]["total"], float)
 
 
-@pytest.mark.parametrize("stage", STAGES)
+# hazards puts craters and rocks on the straight start-goal line by design, so the
+# scripted goal-seeker is meant to fail there: tests/test_hazards.py drives it with A*.
+@pytest.mark.parametrize("stage", [s for s in STAGES if s != "hazards"])
 def test_random_rollout_and_scripted_drive_small(stage):
     env = LunarRoverEnv(stage, small=True)
     env.reset(seed=0)
