@@ -12,6 +12,15 @@ with probability ``noise`` a random action is driven instead, so the data holds 
 recoveries a cloned policy needs once it drifts off the expert's path. Episodes on
 which A* finds no path are dropped (the expert would only drive straight at the goal).
 
+The expert is A* (``--bc-expert astar``), or the privileged local planner
+(``--bc-expert local``, agents/baselines.py), which steers by the true slope a few
+metres ahead: its turns are ones the rover's sensors can explain, where A*'s follow a
+global plan they cannot see. With ``--dagger-iters N`` (DAgger, Ross et al. 2011)
+each further round drives the policy cloned so far (the expert with probability
+β = 0.5^round), the expert labels every state the policy reached, and the policy is
+retrained on everything collected: the states a clone drifts into are the ones it
+must learn to recover from.
+
 Besides the action (cross-entropy), the critic learns the discounted return of each
 demonstration step, so PPO's first updates do not start from an untrained value.
 """
@@ -34,6 +43,8 @@ class CloneConfig:
 
     episodes: int = 0  # A* demonstration episodes (0 = no cloning)
     noise: float = 0.2  # [-] DART: chance a random action is driven instead of the expert's
+    expert: str = "astar"  # who labels the states: "astar" (whole map) or "local" (true slope a few metres ahead)
+    dagger_iters: int = 0  # further rounds that drive the clone and aggregate the expert's labels (DAgger)
     episodes_per_map: int = 5  # demonstrations per procedural map
     epochs: int = 4  # passes over the demonstrations
     batch_size: int = 256
@@ -51,27 +62,59 @@ def _check(cfg: CloneConfig) -> None:
         raise CloneError(f"--bc-episodes must be at least 1 to clone A*, got {cfg.episodes}")
     if not 0.0 <= cfg.noise < 1.0:
         raise CloneError(f"--bc-noise must be in [0, 1), got {cfg.noise}")
+    if cfg.expert not in EXPERTS:
+        raise CloneError(f"unknown --bc-expert {cfg.expert!r}; valid experts are: {', '.join(EXPERTS)}")
+    if cfg.dagger_iters < 0:
+        raise CloneError(f"--dagger-iters must be ≥ 0, got {cfg.dagger_iters}")
     if cfg.epochs < 1 or cfg.batch_size < 1 or not cfg.lr > 0:
         raise CloneError(f"cloning needs epochs ≥ 1, batch_size ≥ 1 and lr > 0, got {asdict(cfg)}")
 
 
+class _LocalExpert:
+    """The local planner as a labeller: it never fails to plan."""
+
+    plan_error = None
+
+    def __init__(self) -> None:
+        from .baselines import LocalPlannerAgent
+
+        self.inner = LocalPlannerAgent()
+
+    def reset(self, env) -> None:
+        self.inner.reset(env, None)
+
+    def predict(self, obs, env) -> int:
+        return int(self.inner.act(obs, env))
+
+
+def _astar_expert():
+    from .astar import AStarAgent
+
+    return AStarAgent()
+
+
+#: Expert name → factory of an object with ``reset(env)``, ``predict(obs, env)`` and ``plan_error``.
+EXPERTS: dict[str, Callable[[], Any]] = {"astar": _astar_expert, "local": _LocalExpert}
+
+
 def collect_demonstrations(env, cfg: CloneConfig, seed: int, first: int = 0, count: Optional[int] = None,
-                           ) -> dict[str, Any]:
-    """Drive A* episodes ``first .. first+count-1`` in ``env`` with DART noise.
+                           learner: Any = None, beta: float = 1.0) -> dict[str, Any]:
+    """Drive episodes ``first .. first+count-1`` in ``env``, the expert labelling every step.
 
     Episode k starts from ``env.reset(seed=seed + k)`` on procedural map
     ``DEMO_MAP_SEED_BASE + seed + k // episodes_per_map`` and draws its noise from its
     own generator, so a split into shards (one per worker) gives the same data.
+    Each step drives the expert's action with probability ``beta`` and otherwise
+    ``learner``'s (an agent with ``reset(env, seed)`` and ``act(obs, env)``: DAgger),
+    then a random action instead with probability ``cfg.noise`` (DART).
 
     Returns a dict with ``obs`` (dict of stacked arrays), ``actions`` (the expert's
     labels), ``returns`` (discounted return from each step), and the counts
     ``episodes`` (kept), ``successes`` and ``dropped`` (A* found no path).
     """
-    from .astar import AStarAgent
-
     _check(cfg)
     count = cfg.episodes - first if count is None else count
-    expert = AStarAgent()
+    expert = EXPERTS[cfg.expert]()
     n_actions = int(env.action_space.n)
     keys = list(env.observation_space.spaces)
     buf: dict[str, list[np.ndarray]] = {k: [] for k in keys}
@@ -84,6 +127,8 @@ def collect_demonstrations(env, cfg: CloneConfig, seed: int, first: int = 0, cou
         opts = {"map_seed": DEMO_MAP_SEED_BASE + seed + k // max(1, cfg.episodes_per_map)} if procedural else {}
         obs, info = env.reset(seed=seed + k, options=opts)
         expert.reset(env)
+        if learner is not None:
+            learner.reset(env, seed + k)
         if expert.plan_error is not None:
             dropped += 1
             continue
@@ -95,7 +140,11 @@ def collect_demonstrations(env, cfg: CloneConfig, seed: int, first: int = 0, cou
             for key in keys:
                 ep_obs[key].append(obs[key])
             ep_act.append(label)
-            drive = int(rng.integers(n_actions)) if rng.random() < cfg.noise else label
+            drive = label
+            if learner is not None and rng.random() >= beta:
+                drive = int(learner.act(obs, env))
+            if rng.random() < cfg.noise:
+                drive = int(rng.integers(n_actions))
             obs, reward, term, trunc, info = env.step(drive)
             ep_rew.append(float(reward))
             if term or trunc:
@@ -136,6 +185,11 @@ def merge_demonstrations(parts: list[dict[str, Any]]) -> dict[str, Any]:
     if not len(merged["actions"]):
         raise CloneError(f"A* found no path in any of the {merged['dropped']} demonstration episodes; nothing to clone")
     return merged
+
+
+def dagger_beta(round_: int) -> float:
+    """Share of steps the expert drives in DAgger round ``round_`` (0 = plain demonstrations)."""
+    return 0.5 ** int(round_)
 
 
 def clone_policy(policy, demos: dict[str, Any], cfg: CloneConfig, seed: int,

@@ -66,9 +66,11 @@ class TrainSpec:
     overrides: dict[str, Any] = field(default_factory=dict)  # env settings for every stage
     hyper: dict[str, Any] = field(default_factory=dict)  # preset field overrides (--hp)
     init: str = ""  # start from this saved agent's weights (fine-tuning, e.g. in physics mode)
-    bc_episodes: int = 0  # PPO: clone A* from this many demonstrations on the first stage before RL (0 = off)
+    bc_episodes: int = 0  # PPO: clone the expert from this many demonstrations on the first stage before RL (0 = off)
     bc_noise: float = 0.2  # DART noise of the demonstrations (agents/imitation.py)
     bc_epochs: int = 4  # passes over the demonstrations
+    bc_expert: str = "astar"  # who demonstrates: astar or local (agents/imitation.py EXPERTS)
+    dagger_iters: int = 0  # DAgger rounds after the first demonstrations (0 = plain cloning)
     command: str = ""
     device: str = "auto"
     torch_threads: int = 1  # intra-op threads of the learner; more only pays on idle cores
@@ -337,10 +339,10 @@ def _check_memory(spec: TrainSpec, pcfg, resume: bool) -> None:
                 f"(> --max-buffer-gb {spec.max_buffer_gb}); lower buffer_size or raise the limit"
             )
     if clone:
-        need = spec.bc_episodes * t * (per / 2) / 2**30
+        need = spec.bc_episodes * (1 + spec.dagger_iters) * t * (per / 2) / 2**30
         if need > spec.max_buffer_gb:
             raise TrainError(
-                f"{spec.bc_episodes} A* demonstrations of up to {t} steps on {spec.stages[0]} may need "
+                f"{spec.bc_episodes * (1 + spec.dagger_iters)} demonstrations of up to {t} steps on {spec.stages[0]} may need "
                 f"{need:.1f} GB (> --max-buffer-gb {spec.max_buffer_gb}); use fewer --bc-episodes or raise the limit"
             )
 
@@ -381,61 +383,93 @@ def _init_from(model, spec: TrainSpec, vec) -> None:
 
 
 def _collect_shard(stage: str, mode: str, small: bool, overrides: dict[str, Any], cfg, seed: int,
-                   first: int, count: int) -> dict[str, Any]:
-    """One worker's share of the A* demonstrations (module level, so it pickles)."""
+                   first: int, count: int, learner_dir: str = "", beta: float = 1.0) -> dict[str, Any]:
+    """One worker's share of the demonstrations (module level, so it pickles).
+
+    ``learner_dir``: a saved policy that drives (sampled) when the expert does not (DAgger).
+    """
     from .imitation import collect_demonstrations
 
     env = _worker_env(stage, mode, small, overrides)
     try:
-        return collect_demonstrations(env, cfg, seed, first=first, count=count)
+        learner = None
+        if learner_dir:
+            from .store import load_policy
+
+            learner = load_policy(Path(learner_dir), env.observation_space, env.action_space, greedy=False)
+        return collect_demonstrations(env, cfg, seed, first=first, count=count, learner=learner, beta=beta)
     finally:
         env.close()
 
 
-def clone_astar(model, spec: TrainSpec, pcfg, workers: int = 1,
-                report: Optional[Callable[[str], None]] = None) -> dict[str, Any]:
-    """Behaviour-clone A* into ``model``'s policy on the first stage (``--bc-episodes``).
+def clone_expert(model, spec: TrainSpec, pcfg, workers: int = 1, out: Optional[Path] = None,
+                 report: Optional[Callable[[str], None]] = None) -> dict[str, Any]:
+    """Behaviour-clone the expert into ``model``'s policy on the first stage (``--bc-episodes``).
 
     Demonstrations are collected in ``spec.mode`` on procedural maps no training or
     evaluation episode uses, split over ``workers`` processes (the data does not depend
-    on the split). Returns what was done, for train.json and agent.json.
+    on the split). With ``--dagger-iters N``, N more rounds of ``bc_episodes`` episodes
+    each are driven by the clone so far (saved to ``out/dagger/`` for the workers),
+    labelled by the expert, and added to the data before retraining. Returns what was
+    done, for train.json and agent.json.
     """
-    from .imitation import CloneConfig, clone_policy, merge_demonstrations
+    from .imitation import CloneConfig, clone_policy, dagger_beta, merge_demonstrations
 
-    cfg = CloneConfig(episodes=spec.bc_episodes, noise=spec.bc_noise, epochs=spec.bc_epochs, gamma=pcfg.gamma)
+    cfg = CloneConfig(episodes=spec.bc_episodes, noise=spec.bc_noise, epochs=spec.bc_epochs, gamma=pcfg.gamma,
+                      expert=spec.bc_expert, dagger_iters=spec.dagger_iters)
     stage = spec.stages[0]
     t0 = time.perf_counter()
     workers = max(1, min(int(workers), cfg.episodes))
-    bounds = np.linspace(0, cfg.episodes, workers + 1).astype(int)
-    jobs = [(stage, spec.mode, spec.small, dict(spec.overrides), cfg, spec.seed, int(a), int(b - a))
-            for a, b in zip(bounds[:-1], bounds[1:])]
-    if report:
-        report(f"cloning A*: collecting {cfg.episodes} demonstrations on {stage} ({spec.mode}, {workers} worker(s))")
-    if workers == 1:
-        parts = [_collect_shard(*jobs[0])]
-    else:
-        import multiprocessing as mp
+    data: list[dict[str, Any]] = []
+    rounds: list[dict[str, Any]] = []
+    res: dict[str, Any] = {}
+    t_collect = 0.0
+    for r in range(cfg.dagger_iters + 1):
+        beta = dagger_beta(r)
+        learner_dir = ""
+        if r > 0:
+            assert out is not None, "DAgger rounds need a run folder for the clone"
+            learner_dir = str(out / "dagger")
+            save_policy(model, Path(learner_dir), spec.algo, pcfg, {"stage": stage, "dagger_round": r})
+        base = r * cfg.episodes  # every round has episodes (and maps) of its own
+        bounds = np.linspace(0, cfg.episodes, workers + 1).astype(int)
+        jobs = [(stage, spec.mode, spec.small, dict(spec.overrides), cfg, spec.seed, base + int(a), int(b - a),
+                 learner_dir, beta) for a, b in zip(bounds[:-1], bounds[1:])]
+        tag = f"cloning {cfg.expert}" + (f" (DAgger round {r}/{cfg.dagger_iters}, expert drives {100 * beta:.0f}%)"
+                                          if cfg.dagger_iters else "")
+        if report:
+            report(f"{tag}: collecting {cfg.episodes} episodes on {stage} ({spec.mode}, {workers} worker(s))")
+        tc = time.perf_counter()
+        if workers == 1:
+            parts = [_collect_shard(*jobs[0])]
+        else:
+            import multiprocessing as mp
 
-        # Pool's exit terminates the workers: after Ctrl-C they stop at once instead of
-        # finishing their shards (they ignore SIGINT themselves).
-        with mp.get_context("forkserver").Pool(workers) as pool:
-            parts = pool.starmap(_collect_shard, jobs)
-    demos = merge_demonstrations(parts)
-    del parts
-    t_collect = time.perf_counter() - t0
-    if report:
-        report(f"cloning A*: {len(demos['actions'])} steps from {demos['episodes']} episodes "
-               f"({demos['successes']} reached the goal, {demos['dropped']} had no path) in {t_collect:.0f} s; "
-               f"training {cfg.epochs} epoch(s)")
-    res = clone_policy(model.policy, demos, cfg, spec.seed,
-                       progress=(lambda e, st: report(f"cloning A*: epoch {e}/{cfg.epochs}, accuracy "
-                                                      f"{100 * st['accuracy']:.1f}%, cross-entropy {st['ce']:.3f}"))
-                       if report else None)
+            # Pool's exit terminates the workers: after Ctrl-C they stop at once instead of
+            # finishing their shards (they ignore SIGINT themselves).
+            with mp.get_context("forkserver").Pool(workers) as pool:
+                parts = pool.starmap(_collect_shard, jobs)
+        part = merge_demonstrations(parts)
+        del parts
+        t_collect += time.perf_counter() - tc
+        data.append(part)
+        demos = merge_demonstrations(data) if len(data) > 1 else part
+        if report:
+            report(f"{tag}: {len(part['actions'])} steps from {part['episodes']} episodes "
+                   f"({part['successes']} reached the goal, {part['dropped']} had no path); "
+                   f"training {cfg.epochs} epoch(s) on {len(demos['actions'])} steps")
+        res = clone_policy(model.policy, demos, cfg, spec.seed + r,
+                           progress=(lambda e, st: report(f"{tag}: epoch {e}/{cfg.epochs}, accuracy "
+                                                          f"{100 * st['accuracy']:.1f}%, cross-entropy {st['ce']:.3f}"))
+                           if report else None)
+        rounds.append({"round": r, "beta": beta, "episodes": part["episodes"], "successes": part["successes"],
+                       "steps": int(len(part["actions"])), "final": res["epochs"][-1]})
+        del demos
     return {
         "config": dataclasses.asdict(cfg), "stage": stage, "mode": spec.mode,
-        "episodes": demos["episodes"], "successes": demos["successes"], "dropped": demos["dropped"],
-        "samples": res["samples"], "epochs": res["epochs"], "collect_s": t_collect, "clone_s": res["wall_s"],
-        "wall_s": time.perf_counter() - t0,
+        "episodes": sum(d["episodes"] for d in data), "successes": sum(d["successes"] for d in data),
+        "dropped": sum(d["dropped"] for d in data), "samples": res["samples"], "epochs": res["epochs"],
+        "rounds": rounds, "collect_s": t_collect, "wall_s": time.perf_counter() - t0,
     }
 
 
@@ -491,7 +525,14 @@ def train(spec: TrainSpec, resume: bool = False, progress: Optional[Callable[[di
     if spec.timesteps < (0 if spec.bc_episodes > 0 else 1):
         raise TrainError("--timesteps must be at least 1 (0 only with --bc-episodes: clone A* and stop)")
     if spec.bc_episodes > 0 and spec.algo != "ppo":
-        raise TrainError(f"--bc-episodes clones A* into a PPO policy; {spec.algo} is not supported")
+        raise TrainError(f"--bc-episodes clones an expert into a PPO policy; {spec.algo} is not supported")
+    if spec.bc_episodes > 0:
+        from .imitation import EXPERTS
+
+        if spec.bc_expert not in EXPERTS:
+            raise TrainError(f"unknown --bc-expert {spec.bc_expert!r}; valid experts are: {', '.join(EXPERTS)}")
+        if spec.dagger_iters < 0:
+            raise TrainError(f"--dagger-iters must be ≥ 0, got {spec.dagger_iters}")
 
     import torch
 
@@ -532,7 +573,7 @@ def train(spec: TrainSpec, resume: bool = False, progress: Optional[Callable[[di
                     progress({"timesteps": 0, "total": spec.timesteps, "stage": spec.stages[0],
                               "episodes": 0, "success_rate": 0.0, "fps": 0.0, "event": msg})
 
-            bc = clone_astar(model, spec, pcfg, workers=pcfg.n_envs, report=say)
+            bc = clone_expert(model, spec, pcfg, workers=pcfg.n_envs, out=out, report=say)
             state.wall_s += bc["wall_s"]
             atomic_write_text(out / "bc.json", json.dumps(bc, indent=2) + "\n")
         elif (out / "bc.json").is_file():
@@ -541,7 +582,7 @@ def train(spec: TrainSpec, resume: bool = False, progress: Optional[Callable[[di
                 "mode": spec.mode, "seed": spec.seed, "preset_name": spec.preset}
         if bc is not None:
             meta["behaviour_cloning"] = {k: bc[k] for k in ("config", "stage", "mode", "episodes", "successes",
-                                                            "samples", "wall_s")} | {"final": bc["epochs"][-1]}
+                                                            "samples", "wall_s")} | {"final": bc["epochs"][-1], "rounds": bc.get("rounds", [])}
         cb = CurriculumCallback(spec, state, out, meta, progress, stop, pcfg)
         t0 = time.perf_counter()
         steps0 = int(model.num_timesteps)

@@ -142,7 +142,7 @@ def test_clone_only_run_makes_an_agent_without_rl(tmp_path):
 
 
 @pytest.mark.parametrize("extra, says", [
-    (["--algo", "ppo", "--stages", "scene2", "--bc-episodes", "5000"], "A* demonstrations"),
+    (["--algo", "ppo", "--stages", "scene2", "--bc-episodes", "5000"], "demonstrations of up to"),
     (["--algo", "dqn", "--stages", "scene1", "--hp", "buffer_size=1000000"], "replay buffer"),
 ])
 def test_runs_that_would_not_fit_in_memory_are_refused_before_anything_is_written(tmp_path, extra, says):
@@ -178,3 +178,46 @@ def test_ctrl_c_while_cloning_exits_cleanly_and_says_there_is_nothing_to_resume(
             p.kill()
     assert p.returncode == 130, err
     assert "no checkpoint to resume" in err and "Traceback" not in err
+
+
+class _AlwaysLeft:
+    name = "left"
+
+    def reset(self, env, seed=None):
+        pass
+
+    def act(self, obs, env=None):
+        return 0
+
+
+def test_dagger_collection_drives_the_learner_and_keeps_the_experts_labels(env):
+    cfg = CloneConfig(episodes=2, noise=0.0, expert="local")
+    plain = collect_demonstrations(env, cfg, seed=4)
+    beta1 = collect_demonstrations(env, cfg, seed=4, learner=_AlwaysLeft(), beta=1.0)
+    _same(plain, beta1)  # the expert always drives at β = 1: the learner is never asked
+    driven = collect_demonstrations(env, cfg, seed=4, learner=_AlwaysLeft(), beta=0.0)
+    # the learner drove (circling left, the goal is not reached) while the expert labelled
+    # the states it reached: mostly not "hard left"
+    assert driven["successes"] == 0 and plain["successes"] == 2
+    assert (driven["actions"] != 0).mean() > 0.5
+
+
+def test_train_cli_dagger_with_the_local_expert_records_its_rounds(tmp_path):
+    out = tmp_path / "dg"
+    r = runner.invoke(app, ["train", "--stages", "scene1", "--timesteps", "0", "--small", "--n-envs", "1",
+                            "--out", str(out), "--bc-episodes", "2", "--bc-epochs", "1", "--bc-expert", "local",
+                            "--dagger-iters", "1", "--hp", "heading_gain=10"])
+    assert r.exit_code == 0, r.output
+    bc = json.loads((out / "bc.json").read_text())
+    assert bc["config"]["expert"] == "local" and [x["beta"] for x in bc["rounds"]] == [1.0, 0.5]
+    assert bc["samples"] == sum(x["steps"] for x in bc["rounds"]) and bc["episodes"] == 4
+    assert (out / "dagger" / "policy.pt").is_file()  # the clone that drove round 1
+    assert "--bc-expert local --dagger-iters 1" in read_agent_info(out)["command"]
+
+
+def test_an_unknown_expert_is_refused_before_anything_is_written(tmp_path):
+    p = subprocess.run([sys.executable, "-m", "app.cli", "train", "--stages", "scene1", "--small", "--timesteps", "0",
+                        "--out", str(tmp_path / "x"), "--bc-episodes", "2", "--bc-expert", "oracle"],
+                       capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert p.returncode == 2 and "astar, local" in p.stderr and "Traceback" not in p.stderr, p.stderr
+    assert not (tmp_path / "x").exists()
