@@ -374,10 +374,36 @@ def _check_init(spec: TrainSpec, pcfg) -> None:
 
 def _init_from(model, spec: TrainSpec, vec) -> None:
     """Load a saved agent's weights into ``model`` (checked by :func:`_check_init`)."""
-    from .store import load_policy
+    from .store import AgentError, load_policy
 
-    src = load_policy(Path(spec.init), vec.observation_space, vec.action_space)
-    model.policy.load_state_dict(src.model.policy.state_dict())
+    from .store import read_agent_info
+
+    space = vec.observation_space
+    parent_state = read_agent_info(Path(spec.init)).get("observation_space", {}).get("state", {}).get("shape")
+    n_new = int(space["state"].shape[0])
+    if parent_state and int(parent_state[0]) < n_new:
+        # A parent trained on the paper's 4-d state seeds a policy whose state has more
+        # components (state_attitude): the first layer after the extractor gets zero
+        # weights on them, so the child starts acting exactly as its parent did.
+        import gymnasium as gym
+
+        n_old = int(parent_state[0])
+        st = space["state"]
+        old_space = gym.spaces.Dict({**space.spaces, "state": gym.spaces.Box(st.low[:n_old], st.high[:n_old],
+                                                                             dtype=st.dtype)})
+        src = load_policy(Path(spec.init), old_space, vec.action_space).model.policy.state_dict()
+        dst = model.policy.state_dict()
+        for k, v in src.items():
+            if dst[k].shape != v.shape:
+                if not (v.ndim == 2 and dst[k].shape[0] == v.shape[0] and dst[k].shape[1] == v.shape[1] + n_new - n_old):
+                    raise AgentError(f"--init {spec.init}: cannot widen {k} from {tuple(v.shape)} to {tuple(dst[k].shape)}")
+                w = dst[k].new_zeros(dst[k].shape)
+                w[:, :v.shape[1]] = v  # the state is the last block of the extractor's output
+                src[k] = w
+        model.policy.load_state_dict(src)
+    else:
+        src = load_policy(Path(spec.init), space, vec.action_space)
+        model.policy.load_state_dict(src.model.policy.state_dict())
     if spec.algo == "dqn":
         model.q_net_target.load_state_dict(model.q_net.state_dict())
 

@@ -219,6 +219,10 @@ class EnvConfig:
     # info, on a map that has none). 0 = no check.
     connected_task_slope_deg: float = 15.0  # [deg]
     new_map_every: int = 0  # [resets] draw a fresh procedural map every N resets (0 = keep the first)
+    # Beyond the paper (whose state s_t3 is 4-d): also give the policy its pitch / θ_max
+    # and roll / φ_max, so it can feel a slope steepen before the attitude limit ends the
+    # episode (issue 10's ablation). Changes the observation space: False is paper-exact.
+    state_attitude: bool = False  # [-] state gains pitch and roll (6-d instead of 4-d)
 
 
 def _field_names(cls: type) -> list[str]:

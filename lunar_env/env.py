@@ -50,7 +50,9 @@ class LunarRoverEnv(gym.Env):
       missing returns = 255;
     - ``lidar``: float32 (3, 180), the last 3 scans / range_max, missing returns = 1;
     - ``state``: float32 (4,): heading error to the goal / π, distance to the goal /
-      start distance (clipped to [0, 2]), last v / v_max, last ω / ω_max.
+      start distance (clipped to [0, 2]), last v / v_max, last ω / ω_max; with
+      ``state_attitude`` (beyond the paper) (6,): also pitch / θ_max and roll / φ_max,
+      clipped to [-2, 2].
     Index 0 of each stack is the newest frame.
 
     ## Rewards
@@ -133,23 +135,22 @@ class LunarRoverEnv(gym.Env):
         self._resets_on_map = 0
 
         lc, dc = config.lidar, config.depth
+        s_lo, s_hi = [-1.0, 0.0, 0.0, -1.0], [1.0, 2.0, 1.0, 1.0]
+        if config.state_attitude:
+            s_lo, s_hi = s_lo + [-2.0, -2.0], s_hi + [2.0, 2.0]
         self.action_space = spaces.Discrete(len(ACTIONS))
         self.observation_space = spaces.Dict(
             {
                 "depth": spaces.Box(0, 255, (dc.stack, dc.height, dc.width), np.uint8),
                 "lidar": spaces.Box(0.0, 1.0, (lc.stack, lc.beams), np.float32),
-                "state": spaces.Box(
-                    np.array([-1.0, 0.0, 0.0, -1.0], np.float32),
-                    np.array([1.0, 2.0, 1.0, 1.0], np.float32),
-                    dtype=np.float32,
-                ),
+                "state": spaces.Box(np.array(s_lo, np.float32), np.array(s_hi, np.float32), dtype=np.float32),
             }
         )
         self._lidar_stack = np.ones((lc.stack, lc.beams), np.float32)
         self._depth_stack = np.full((dc.stack, dc.height, dc.width), 255, np.uint8)
         self._ranges = np.full(lc.beams, lc.range_max_m, np.float32)
         self._depth_m = np.full((dc.height, dc.width), dc.range_max_m, np.float32)
-        self._state_vec = np.zeros(4, np.float32)
+        self._state_vec = np.zeros(len(s_lo), np.float32)
         #: Per-part seconds accumulated by step() when set to a dict (``lunar-demo bench``).
         self.timings: Optional[dict[str, float]] = None
         self._reset_episode_fields()
@@ -181,6 +182,9 @@ class LunarRoverEnv(gym.Env):
                 getattr(old, name).beams if name == "lidar" else getattr(old, name).width,
             ):
                 raise ConfigError(f"{name} shape cannot change on a live env: spaces are identical across stages")
+        if cfg.state_attitude != old.state_attitude:
+            raise ConfigError("state_attitude changes the observation space and cannot change on a live env; "
+                              "make a new env with it set")
         self._pending = cfg
         return "applies at the next reset"
 
@@ -510,12 +514,16 @@ class LunarRoverEnv(gym.Env):
         heading_err = (heading_err + math.pi) % (2 * math.pi) - math.pi
         d = math.hypot(dx, dy)
         rc = self.cfg.rover
-        self._state_vec[:] = (
+        self._state_vec[:4] = (
             heading_err / math.pi,
             min(max(d / self._d_start, 0.0), 2.0),
             self._last_action[0] / rc.v_max,
             self._last_action[1] / rc.omega_max,
         )
+        if self.cfg.state_attitude:
+            r = self.cfg.reward
+            self._state_vec[4] = st.pitch_deg / r.theta_max
+            self._state_vec[5] = st.roll_deg / r.phi_max
 
     def _obs(self) -> dict[str, np.ndarray]:
         return {

@@ -10,6 +10,7 @@ import pytest
 
 import lunar_env  # noqa: F401  (registers LunarRover-v0)
 from curricula import STAGES
+from lunar_env.config import ConfigError
 from lunar_env.env import ACTIONS, LunarRoverEnv
 from lunar_env.terrain import TerrainError, flat
 
@@ -366,3 +367,24 @@ def test_a_map_with_its_centre_in_a_crater_is_replaced_by_the_next_seed():
     fixed = make_env(plane_map(60.0, slope_deg=30.0))  # a given map is never replaced
     with pytest.raises(TerrainError, match="gentler"):
         fixed.reset(seed=0)
+
+
+def test_state_attitude_adds_pitch_and_roll_over_their_limits():
+    paper = make_env(plane_map(slope_deg=10.0))
+    assert paper.observation_space["state"].shape == (4,)
+    env = make_env(plane_map(slope_deg=10.0), state_attitude=True)
+    assert env.observation_space["state"].shape == (6,)
+    # facing uphill (+x) the rover pitches 10° nose-up: 10/20 of θ_max; facing +y it rolls
+    obs, info = env.reset(seed=0, options={"start": (0.0, 0.0, 0.0), "goal": (10.0, 0.0)})
+    assert env.observation_space.contains(obs)
+    assert abs(obs["state"][4]) == pytest.approx(0.5, abs=0.03) and abs(obs["state"][5]) < 0.03
+    assert obs["state"][4] * info["pitch_deg"] > 0  # same sign as the env's pitch
+    obs, _ = env.reset(seed=0, options={"start": (0.0, 0.0, math.pi / 2), "goal": (0.0, 10.0)})
+    assert abs(obs["state"][5]) == pytest.approx(0.5, abs=0.03) and abs(obs["state"][4]) < 0.03
+    # the first four components are the paper's, unchanged
+    p_obs, _ = paper.reset(seed=0, options={"start": (0.0, 0.0, math.pi / 2), "goal": (0.0, 10.0)})
+    assert np.array_equal(p_obs["state"], obs["state"][:4])
+    with pytest.raises(ConfigError, match="state_attitude"):
+        env.configure(state_attitude=False)
+    env.close()
+    paper.close()

@@ -81,3 +81,38 @@ def test_a_shared_extractor_seeds_separate_actor_and_critic_extractors(tmp_path)
     train(_spec(tmp_path, "sep2", timesteps=64, hyper={"separate_networks": True}))
     with pytest.raises(AgentError, match="same algorithm, network and preset"):
         train(_spec(tmp_path, "bad", timesteps=64, init=str(tmp_path / "sep2")))
+
+
+def test_a_paper_state_parent_seeds_a_state_attitude_child_that_acts_alike(tmp_path):
+    import numpy as np
+
+    from agents.store import load_policy
+    from lunar_env.env import LunarRoverEnv
+
+    train(_spec(tmp_path, "paper", timesteps=64))
+    child_spec = _spec(tmp_path, "att", timesteps=2, init=str(tmp_path / "paper"),
+                       overrides={"state_attitude": True}, hyper={"n_steps": 2, "batch_size": 2, "n_epochs": 1,
+                                                                   "actor_lr": 1e-12, "critic_lr": 1e-12})
+    train(child_spec)
+    e4 = LunarRoverEnv("scene1", small=True)
+    e6 = LunarRoverEnv("scene1", small=True, overrides={"state_attitude": True})
+    parent = load_policy(tmp_path / "paper", e4.observation_space, e4.action_space, greedy=True)
+    child = load_policy(tmp_path / "att", e6.observation_space, e6.action_space, greedy=True)
+    obs, _ = e6.reset(seed=5)
+    for pitch_roll in ([0.0, 0.0], [1.5, -1.2]):
+        o6 = {**obs, "state": np.concatenate([obs["state"][:4], np.float32(pitch_roll)])}
+        o4 = {**obs, "state": obs["state"][:4]}
+        with th.no_grad():
+            v6, lp6, _ = child.model.policy.evaluate_actions(*_batch(child, o6))
+            v4, lp4, _ = parent.model.policy.evaluate_actions(*_batch(parent, o4))
+        # the new inputs start with zero weight: the child's value and policy are the parent's
+        assert float(v6) == pytest.approx(float(v4), abs=1e-4)
+        assert float(lp6) == pytest.approx(float(lp4), abs=1e-4)
+    e4.close()
+    e6.close()
+
+
+def _batch(agent, obs):
+    policy = agent.model.policy
+    t, _ = policy.obs_to_tensor(obs)
+    return t, th.zeros(1, dtype=th.long)
