@@ -17,6 +17,12 @@ with the env's own Table-1 actions (pure pursuit), so A* is scored by exactly th
 metrics the learned agents are. It reads the map (A* is the map-based method), which
 the learned agents never do.
 
+Two named configurations are the evaluator's two A* agents: :data:`PAPER_ASTAR`
+(``astar``: the paper's shortest path, blocking only what exceeds the attitude limits)
+and :data:`SAFE_ASTAR` (``astar-safe``: a stricter 15° limit and a slope cost).
+``TraversabilityConfig()``'s own defaults (15°, no slope cost) are what the hierarchical
+agent (``astar+NAME``) and the A* demonstrations for behaviour cloning plan with.
+
 Grid convention, as the height map's: arrays are indexed ``[j, i]`` with column ``i``
 along +x and row ``j`` along +y; cells and paths are given as ``(i, j)``.
 """
@@ -31,10 +37,13 @@ from typing import Any, Optional, Sequence
 import numpy as np
 from numba import njit
 
+from lunar_env.config import RewardConfig
 from lunar_env.env import ACTIONS
 from lunar_env.terrain import HeightMap
 
 __all__ = [
+    "PAPER_ASTAR",
+    "SAFE_ASTAR",
     "AStarAgent",
     "Path",
     "PlanningError",
@@ -85,6 +94,25 @@ class TraversabilityConfig:
     # used); a coarse cell is blocked if any map cell under it is. None = the map's cell.
     planning_cell_m: Optional[float] = None  # [m] planning grid spacing
     snap_radius_m: float = 1.5  # [m] a blocked start/goal moves to the nearest free cell this close
+
+
+#: ``astar``, the paper's baseline (§5.3): "leads directly to the target point, avoiding
+#: obstacle areas ... that exceed the capability limit". The shortest path, blocking only
+#: slopes beyond the env's attitude limits (θ_max = φ_max = 20°, RewardConfig) and no
+#: slope cost. Roughness, step height and the footprint inflation stay: a rock or a
+#: rock field is beyond the rover's capability too (a 0.2 m step is two wheel radii,
+#: and a return within d_min = 0.5 m of the lidar ends the episode as a collision), and
+#: central-difference slopes on 0.25 m cells miss narrow rock edges.
+PAPER_ASTAR = TraversabilityConfig(
+    max_slope_deg=min(RewardConfig().theta_max, RewardConfig().phi_max),
+    slope_cost=0.0,
+)
+
+#: ``astar-safe``: the stricter planner (SPEC: "adds slope cost and a stricter slope
+#: limit"): slopes over 15° blocked (room for the attitude swinging on rough ground
+#: and in turns), and a metre on the steepest allowed slope costs 2 m, so the path
+#: prefers flat ground and slips least.
+SAFE_ASTAR = TraversabilityConfig(max_slope_deg=15.0, slope_cost=1.0)
 
 
 # --------------------------------------------------------------------------- maps
@@ -807,13 +835,25 @@ class AStarAgent:
         straight for the next corner (or the goal) after a turn or a drift instead of
         first steering back onto the old segment; scene1's T = 100 steps for 20 m
         leaves no time for that detour. With a slope cost only the next waypoint is
-        considered, so the rover cannot cut across the hill the planner went around.
+        considered, so the rover cannot cut across the hill the planner went around;
+        it becomes the one after once the rover is within ``lookahead_m`` of it.
         """
         grid = self._grid
         assert grid is not None
         i0, j0 = grid.index_of_xy(p[0], p[1])
         wp = self._wp_ij
-        last = len(wp) - 1 if grid.cost is None else min(self._next, len(wp) - 1)
+        if grid.cost is None:
+            last = len(wp) - 1
+        else:
+            # Waypoint by waypoint, moving on once within lookahead_m of the current one
+            # (without this the rover circled its first waypoint: astar-safe reached 1 of
+            # 40 scene2 goals).
+            while self._next < len(wp) - 1 and math.hypot(*(p - self.path_xy[self._next])) < self.lookahead_m:
+                self._next += 1
+                # Off sight, keep to the planned segment, not a line from where the rover
+                # last saw the old waypoint (that one cut corners into hazards).
+                self._anchor = self.path_xy[self._next - 1]
+            last = self._next
         for k in range(last, self._next - 1, -1):
             if _line_ok(grid.free, _NO_COST, False, i0, j0, int(wp[k, 0]), int(wp[k, 1]), grid.cell, 0.0):
                 return k

@@ -2,8 +2,15 @@
 
 Every agent sees the same maps, starts and goals: episode ``k`` of an evaluation with
 seed ``s`` resets with ``seed = s + k`` and map seed ``EVAL_MAP_SEED_BASE + s + k //
-episodes_per_map``. Training draws map seeds below 2³¹, so evaluation maps are held
-out.
+episodes_per_map`` (4 by default: at most 4 tasks per map, so a figure is not a
+handful of maps' luck). Training draws map seeds below 2³¹, so evaluation maps are held
+out. The agents of one evaluation or comparison take turns on each task.
+
+Each episode record carries its task's stratum (:mod:`agents.stratify`: does the
+straight, rover-wide start–goal corridor cross ground steeper than θ_max?), so results
+can be split into "clear" and "hazard-crossing" tasks, and two agents (or one PPO
+policy greedy and sampled) on the same tasks get a paired comparison with McNemar's
+exact p.
 """
 
 from __future__ import annotations
@@ -49,14 +56,23 @@ class RandomAgent:
 
 
 class AStarFollower:
-    """Adapter: the A* planner + path follower with the agent interface."""
+    """Adapter: the A* planner + path follower with the agent interface.
+
+    Args:
+        cfg: the traversability map it plans on; :data:`agents.astar.PAPER_ASTAR` (the
+            ``astar`` agent, the default) or :data:`agents.astar.SAFE_ASTAR` (``astar-safe``).
+        name: its label in tables ("astar" by default; the viewer draws the planned path
+            of an agent called "astar").
+        **kwargs: follower settings, see :class:`agents.astar.AStarAgent`.
+    """
 
     name = "astar"
 
-    def __init__(self, **kwargs: Any) -> None:
-        from .astar import AStarAgent
+    def __init__(self, cfg=None, name: str = "astar", **kwargs: Any) -> None:
+        from .astar import PAPER_ASTAR, AStarAgent
 
-        self.inner = AStarAgent(**kwargs)
+        self.inner = AStarAgent(cfg=PAPER_ASTAR if cfg is None else cfg, **kwargs)
+        self.name = name
 
     def reset(self, env, seed: int | None = None) -> None:
         self.inner.reset(env)
@@ -69,6 +85,28 @@ class AStarFollower:
         return getattr(self.inner, "path_xy", None)
 
 
+#: Agents built in, by spec, with what they are (error messages and ``--help`` list them).
+BUILTIN_AGENTS = {
+    "astar": "the paper's A*: shortest path avoiding only ground beyond the attitude limit",
+    "astar-safe": "A* with a 15° slope limit and a slope cost",
+    "local": "privileged local planner: the true slope a few metres ahead",
+    "straight": "steers at the goal, blind to the terrain (the floor)",
+    "random": "uniformly random actions",
+}
+
+#: What ``actions`` may be for :func:`evaluate` and :func:`compare`.
+ACTION_CHOICES = ("greedy", "sampled", "both")
+
+
+def valid_agents_text() -> str:
+    """The agent specs a user may give, for error messages."""
+    from .store import list_agents, shipped_agents_dir
+
+    shipped = ", ".join(sorted(list_agents(shipped_agents_dir()))) or "none shipped yet"
+    return (f"built in: {', '.join(BUILTIN_AGENTS)}; shipped: {shipped}; a folder with agent.json; "
+            "or astar+NAME (A* waypoints for a trained agent NAME)")
+
+
 def resolve_agent_path(spec: str) -> Path:
     """A saved agent's folder from a path or a shipped agent's name."""
     from .store import AgentError, list_agents, shipped_agents_dir
@@ -79,18 +117,30 @@ def resolve_agent_path(spec: str) -> Path:
     shipped = list_agents(shipped_agents_dir())
     if spec in shipped:
         return shipped[spec]
-    names = ", ".join(sorted(shipped)) or "none shipped yet"
-    raise AgentError(f"agent '{spec}' is neither a folder with agent.json nor a shipped agent ({names}); "
-                     "also valid: astar, random, astar+NAME (A* waypoints for a trained agent)")
+    raise AgentError(f"agent '{spec}' is neither a built-in agent, a folder with agent.json nor a shipped "
+                     f"agent; valid agents are {valid_agents_text()}")
 
 
 def make_agent(spec: str, env, seed: int = 0, greedy: bool | None = None):
-    """An agent from a spec: ``astar``, ``random``, a saved-agent folder or a shipped name,
-    or ``astar+AGENT``: A* waypoints with that agent as the local planner."""
+    """An agent from a spec: a built-in (``astar``, ``astar-safe``, ``local``, ``straight``,
+    ``random``), a saved-agent folder or a shipped name, or ``astar+AGENT``: A* waypoints
+    with that agent as the local planner."""
     if spec == "astar":
         return AStarFollower()
+    if spec == "astar-safe":
+        from .astar import SAFE_ASTAR
+
+        return AStarFollower(cfg=SAFE_ASTAR, name="astar-safe")
     if spec == "random":
         return RandomAgent(seed)
+    if spec == "straight":
+        from .baselines import StraightAgent
+
+        return StraightAgent()
+    if spec == "local":
+        from .baselines import LocalPlannerAgent
+
+        return LocalPlannerAgent()
     from .store import load_policy
 
     if spec.startswith("astar+"):
@@ -104,13 +154,39 @@ def make_agent(spec: str, env, seed: int = 0, greedy: bool | None = None):
     return load_policy(folder, env.observation_space, env.action_space, name=folder.name, greedy=greedy)
 
 
+def stochastic_policy(agent) -> Optional[PolicyAgent]:
+    """The policy whose action distribution an agent samples (PPO, also inside ``astar+NAME``), or None.
+
+    DQN's arg-max Q and the planners have no action distribution to sample.
+    """
+    inner = getattr(agent, "policy", agent)
+    if isinstance(inner, PolicyAgent) and inner.algo != "dqn":
+        return inner
+    return None
+
+
+def _actions_label(agent) -> str:
+    pol = agent if isinstance(agent, PolicyAgent) else getattr(agent, "policy", None)
+    if isinstance(pol, PolicyAgent):
+        return "greedy" if pol.greedy else "sampled"
+    return "planner"
+
+
 def run_episode(env, agent, seed: int, map_seed: Optional[int], options: Optional[dict] = None,
                 record_path: bool = False) -> dict[str, Any]:
-    """One episode; returns its metrics record (plus the path if asked)."""
+    """One episode; returns its metrics record (plus the path if asked).
+
+    The record also holds the task: ``stage``, ``seed``, ``map_seed`` (the keys
+    :func:`agents.stratify.paired` matches on), its ``stratum`` and the
+    ``corridor_max_slope_deg`` of the straight start–goal corridor.
+    """
+    from .stratify import task_stratum
+
     opts = dict(options or {})
     if map_seed is not None:
         opts["map_seed"] = map_seed
     obs, info = env.reset(seed=seed, options=opts)
+    stratum, corridor = task_stratum(env)
     agent.reset(env, seed)
     stats = EpisodeStats(env.cfg.control_dt)
     stats.start(info)
@@ -124,8 +200,11 @@ def run_episode(env, agent, seed: int, map_seed: Optional[int], options: Optiona
         if term or trunc:
             break
     rec = stats.finish(info)
+    rec["stage"] = env.cfg.name
     rec["seed"] = seed
     rec["map_seed"] = env.map_seed
+    rec["stratum"] = stratum
+    rec["corridor_max_slope_deg"] = corridor
     if record_path:
         rec["path"] = np.array(env.path)
         rec["slip_trace"] = np.array(slip_trace)
@@ -137,6 +216,84 @@ def run_episode(env, agent, seed: int, map_seed: Optional[int], options: Optiona
     return rec
 
 
+def run_tasks(env, agents: dict[str, Any], episodes: int, seed: int = 0, episodes_per_map: int = 4,
+              progress: Optional[Callable[[int, int, dict], None]] = None,
+              record_paths: bool = False) -> dict[str, list[dict[str, Any]]]:
+    """Every agent on the same ``episodes`` tasks; returns each agent's episode records.
+
+    Task ``k`` resets with ``seed + k`` on procedural map ``EVAL_MAP_SEED_BASE + seed +
+    k // episodes_per_map``; the agents take turns on each task, so each map is built once.
+
+    Args:
+        env: the env (its stage, mode and map recipe).
+        agents: label → agent.
+        progress: called ``(k + 1, episodes, first agent's record)`` after each task.
+    """
+    if episodes_per_map < 1:
+        raise ValueError(f"episodes_per_map must be at least 1, got {episodes_per_map}")
+    recs: dict[str, list[dict[str, Any]]] = {label: [] for label in agents}
+    procedural = env._fixed_map is None
+    for k in range(episodes):
+        ms = EVAL_MAP_SEED_BASE + seed + k // episodes_per_map if procedural else None
+        first = None
+        for label, agent in agents.items():
+            rec = run_episode(env, agent, seed + k, ms, record_path=record_paths)
+            recs[label].append(rec)
+            first = first or rec
+        if progress:
+            progress(k + 1, episodes, first)
+    return recs
+
+
+def summarize(recs: list[dict[str, Any]], stratify: bool = False) -> dict[str, Any]:
+    """:func:`agents.metrics.aggregate`, plus ``strata`` (the same figures per stratum) if asked."""
+    from .stratify import STRATA
+
+    out = aggregate(recs)
+    if stratify:
+        out["strata"] = {}
+        for name in STRATA:
+            sub = [r for r in recs if r.get("stratum") == name]
+            out["strata"][name] = aggregate(sub) if sub else {"episodes": 0, "success_rate": None}
+    return out
+
+
+def _variants(spec: str, env, seed: int, actions: Optional[str], greedy: Optional[bool]) -> dict[str, Any]:
+    """The runs one agent spec makes: ``{"": agent}``, or ``{"greedy": a, "sampled": b}`` for "both"."""
+    if actions not in (None, *ACTION_CHOICES):
+        raise ValueError(f"actions must be one of {', '.join(ACTION_CHOICES)}, got {actions!r}")
+    if actions is not None and greedy is not None and actions != ("greedy" if greedy else "sampled"):
+        raise ValueError(f"actions={actions!r} contradicts greedy={greedy}; give one of them")
+    if actions in ("greedy", "sampled"):
+        greedy = actions == "greedy"
+    if actions != "both":
+        return {"": make_agent(spec, env, seed, greedy=greedy)}
+    g = make_agent(spec, env, seed, greedy=True)
+    if stochastic_policy(g) is None:  # a planner or DQN: greedy and sampled are one run
+        return {"": g}
+    return {"greedy": g, "sampled": make_agent(spec, env, seed, greedy=False)}
+
+
+def _block(agent, spec: str, runs: dict[str, list], stratify: bool) -> dict[str, Any]:
+    """One agent's report: its figures, and with two runs the greedy and sampled ones too.
+
+    With both runs the top-level figures are the sampled run's (what ``eval`` without
+    ``--actions`` reports for PPO), so adding ``--actions both`` changes no figure.
+    """
+    name = getattr(agent, "name", spec)
+    if "" in runs:
+        return {"agent": name, "agent_spec": spec, "actions": _actions_label(agent), **summarize(runs[""], stratify)}
+    out = {"agent": name, "agent_spec": spec, "actions": "sampled", "actions_run": ["greedy", "sampled"],
+           **summarize(runs["sampled"], stratify)}
+    out["greedy"] = summarize(runs["greedy"], stratify)
+    out["sampled"] = summarize(runs["sampled"], stratify)
+    return out
+
+
+def _label(name: str, variant: str) -> str:
+    return f"{name} ({variant})" if variant else name
+
+
 def evaluate(
     agent_spec: str,
     stage: str,
@@ -144,17 +301,38 @@ def evaluate(
     seed: int = 0,
     mode: str = "physics",
     small: bool = False,
-    episodes_per_map: int = 10,
+    episodes_per_map: int = 4,
     progress: Optional[Callable[[int, int, dict], None]] = None,
     env=None,
     record_paths: bool = False,
     torch_threads: int = 1,
     greedy: bool | None = None,
+    stratify: bool = False,
+    actions: Optional[str] = None,
+    against: Optional[str] = None,
 ) -> dict[str, Any]:
-    """Table 3's figures (and more) for one agent on one stage, as ``eval --json`` prints them."""
+    """Table 3's figures (and more) for one agent on one stage, as ``eval --json`` prints them.
+
+    Args:
+        agent_spec: see :func:`make_agent`.
+        episodes_per_map: tasks per procedural map (SPEC: at most 4, so a figure is not a
+            handful of maps' luck).
+        greedy: PPO takes the most likely action (True) or samples (False); None = the
+            agent's default (PPO samples, DQN is greedy). Same as ``actions`` greedy/sampled.
+        stratify: add ``strata``: the figures per stratum ("clear", "hazard-crossing").
+        actions: "greedy", "sampled", or "both": a stochastic policy runs greedy and
+            sampled on the same tasks, reported as ``greedy`` and ``sampled`` blocks
+            (the top level is the sampled run's) and ``paired["greedy vs sampled"]``.
+            Planners (and DQN) run once whatever this says.
+        against: a second agent spec run on the same tasks (with the same ``actions``):
+            its report in ``against``, and ``paired["A vs B"]`` (McNemar's exact p) for
+            every pair of runs.
+    """
     import torch
 
     from lunar_env.env import LunarRoverEnv
+
+    from .stratify import paired as pair_test
 
     # One observation at a time: more intra-op threads only fight the physics and any
     # training beside us (measured: 9 s an episode with 2 threads next to a trainer, 1 s with 1).
@@ -162,36 +340,49 @@ def evaluate(
     own = env is None
     if own:
         env = LunarRoverEnv(stage, mode=mode, small=small)
-    agent = make_agent(agent_spec, env, seed, greedy=greedy)
-    t0 = time.perf_counter()
-    recs = []
-    procedural = env._fixed_map is None
     try:
-        for k in range(episodes):
-            ms = EVAL_MAP_SEED_BASE + seed + k // max(1, episodes_per_map) if procedural else None
-            rec = run_episode(env, agent, seed + k, ms, record_path=record_paths)
-            recs.append(rec)
-            if progress:
-                progress(k + 1, episodes, rec)
+        main = _variants(agent_spec, env, seed, actions, greedy)
+        other = _variants(against, env, seed, actions, greedy) if against else {}
+        main_agent = next(iter(main.values()))
+        name = getattr(main_agent, "name", agent_spec)
+        labelled = {("main", v): a for v, a in main.items()}
+        labelled.update({("against", v): a for v, a in other.items()})
+        t0 = time.perf_counter()
+        got = run_tasks(env, labelled, episodes, seed, episodes_per_map, progress, record_paths)
+        wall = time.perf_counter() - t0
     finally:
         if own:
             env.close()
+    runs_main = {v: got[("main", v)] for v in main}
     out = {
-        "agent": getattr(agent, "name", agent_spec),
-        "agent_spec": agent_spec,
+        **_block(main_agent, agent_spec, runs_main, stratify),
         "stage": env.cfg.name,
         "mode": env.cfg.mode,
         "seed": seed,
-        "actions": ("greedy" if agent.greedy else "sampled") if isinstance(agent, PolicyAgent) else "planner",
-        **aggregate(recs),
+        "episodes_per_map": episodes_per_map,
         "terrain": env.hm.provenance.describe() if env.hm is not None else "",
-        "wall_s": time.perf_counter() - t0,
+        "wall_s": wall,
     }
     base = stage.split("-")[0]
     if base in PAPER_TABLE3 and not small:
         out["paper"] = PAPER_TABLE3[base]
+    paired_out: dict[str, Any] = {}
+    if len(runs_main) == 2:
+        paired_out["greedy vs sampled"] = pair_test(runs_main["greedy"], runs_main["sampled"])
+    if against:
+        other_agent = next(iter(other.values()))
+        oname = getattr(other_agent, "name", against)
+        runs_other = {v: got[("against", v)] for v in other}
+        out["against"] = _block(other_agent, against, runs_other, stratify)
+        for va, ra in runs_main.items():
+            for vb, rb in runs_other.items():
+                if va and vb and va != vb:
+                    continue  # greedy against greedy, sampled against sampled
+                paired_out[f"{_label(name, va)} vs {_label(oname, vb)}"] = pair_test(ra, rb)
+    if paired_out:
+        out["paired"] = paired_out
     if record_paths:
-        out["episodes_detail"] = recs
+        out["episodes_detail"] = runs_main.get("", runs_main.get("sampled"))
     return out
 
 
@@ -204,38 +395,74 @@ def compare(
     small: bool = False,
     progress: Optional[Callable[[str], None]] = None,
     record_paths: bool = False,
+    episodes_per_map: int = 4,
+    stratify: bool = False,
+    actions: Optional[str] = None,
+    greedy: bool | None = None,
 ) -> dict[str, Any]:
-    """Table 5: every agent on every stage with the same seeds; means over all episodes."""
-    from .metrics import aggregate as agg
+    """Table 5: every agent on every stage with the same tasks; means over all episodes.
 
-    per_agent: dict[str, list] = {name: [] for name in agents}
+    Agents take turns on each task (:func:`run_tasks`). With ``actions="both"`` a
+    stochastic policy NAME appears twice, as "NAME (greedy)" and "NAME (sampled)".
+    With two or more entries, ``paired`` holds McNemar's exact test for every pair on
+    the pooled episodes of all stages.
+    """
+    import torch
+
+    from lunar_env.env import LunarRoverEnv
+
+    from .stratify import paired_all
+
+    torch.set_num_threads(1)
+    pooled: dict[str, list] = {}
     per_stage: dict[str, dict[str, Any]] = {}
     detail: dict[str, dict[str, Any]] = {}
     for stage in stages:
-        per_stage[stage] = {}
-        for name, spec in agents.items():
+        env = LunarRoverEnv(stage, mode=mode, small=small)
+        try:
+            runs: dict[str, Any] = {}
+            for name, spec in agents.items():
+                for v, agent in _variants(spec, env, seed, actions, greedy).items():
+                    runs[_label(name, v)] = agent
             if progress:
-                progress(f"compare: {name} on {stage}…")
-            res = evaluate(spec, stage, episodes=episodes, seed=seed, mode=mode, small=small,
-                           episodes_per_map=episodes, record_paths=True)
-            eps = res.pop("episodes_detail")
-            per_agent[name].extend(eps)
-            per_stage[stage][name] = {k: v for k, v in res.items() if k != "paper"}
+                progress(f"compare: {', '.join(runs)} on {stage}…")
+            got = run_tasks(env, runs, episodes, seed, episodes_per_map, record_paths=True)
+        finally:
+            env.close()
+        per_stage[stage] = {}
+        for label, eps in got.items():
+            pooled.setdefault(label, []).extend(eps)
+            per_stage[stage][label] = {"agent": label, "agent_spec": agents.get(label.split(" (")[0], label),
+                                       "stage": env.cfg.name, "mode": env.cfg.mode, "seed": seed,
+                                       "actions": _actions_label(runs[label]), **summarize(eps, stratify),
+                                       "terrain": env.hm.provenance.describe() if env.hm is not None else ""}
             if record_paths:
-                detail.setdefault(stage, {})[name] = eps
+                detail.setdefault(stage, {})[label] = eps
     out = {
         "stages": stages,
         "mode": mode,
         "small": small,
         "seed": seed,
         "episodes_per_stage": episodes,
-        "agents": {name: {"agent": name, "stages": stages, **agg(eps)} for name, eps in per_agent.items()},
+        "episodes_per_map": episodes_per_map,
+        "agents": {label: {"agent": label, "stages": stages, **summarize(eps, stratify)}
+                   for label, eps in pooled.items()},
         "per_stage": per_stage,
         "paper": PAPER_TABLE5,
     }
+    if len(pooled) >= 2:
+        out["paired"] = paired_all(pooled)
     if record_paths:
         out["_detail"] = detail
     return out
+
+
+def _format_strata(res: dict[str, Any], indent: str = "") -> list[str]:
+    lines = []
+    for name, s in res.get("strata", {}).items():
+        rate = "—" if s["success_rate"] is None else f"{100 * s['success_rate']:.1f} %"
+        lines.append(f"{indent}{name:16} {rate:>8} of {s['episodes']} tasks")
+    return lines
 
 
 def format_eval(res: dict[str, Any]) -> str:
@@ -263,8 +490,33 @@ def format_eval(res: dict[str, Any]) -> str:
     lines += [f"{a:38} {b:>12} {c:>10}" for a, b, c in rows]
     fails = ", ".join(f"{k} {v}" for k, v in res["failures"].items()) or "none"
     lines.append(f"failures: {fails}")
+    if "strata" in res:
+        lines.append("success by stratum (straight rover-wide corridor crosses ground steeper than θ_max or not):")
+        lines += _format_strata(res, "  ")
+    for v in ("greedy", "sampled"):
+        if v in res:
+            lines.append(f"{v}: success {100 * res[v]['success_rate']:.1f} % of {res[v]['episodes']}")
+            lines += _format_strata(res[v], "  ")
+    if "against" in res:
+        o = res["against"]
+        lines.append(f"against {o['agent']} (actions {o.get('actions', '?')}): success {100 * o['success_rate']:.1f} % "
+                     f"of {o['episodes']}")
+        lines += _format_strata(o, "  ")
+        for v in ("greedy", "sampled"):
+            if v in o:
+                lines.append(f"  {v}: success {100 * o[v]['success_rate']:.1f} %")
+    lines += _format_paired(res)
     lines.append(f"terrain: {res.get('terrain', '')}")
     return "\n".join(lines)
+
+
+def _format_paired(res: dict[str, Any]) -> list[str]:
+    from .stratify import format_paired
+
+    if not res.get("paired"):
+        return []
+    return ["paired on the same tasks (McNemar's exact test):"] + [
+        "  " + format_paired(k, p) for k, p in res["paired"].items()]
 
 
 def format_compare(res: dict[str, Any]) -> str:
@@ -288,9 +540,21 @@ def format_compare(res: dict[str, Any]) -> str:
         for n in names:
             v = res["agents"][n].get(key)
             s = format(v, fmt) if v is not None else "—"
-            paper = res["paper"].get(n.split("_")[0].lower(), {})
+            paper = res["paper"].get(n.split(" ")[0].split("_")[0].lower(), {})
             if pkey and pkey in paper:
                 s += f" [{format(paper[pkey], fmt)}]"
             cells.append(f"{s:>{width}}")
         lines.append(f"{label:38}" + "".join(cells))
+    if any("strata" in a for a in res["agents"].values()):
+        from .stratify import STRATA
+
+        for st in STRATA:
+            cells = []
+            for n in names:
+                s = res["agents"][n].get("strata", {}).get(st, {})
+                rate = s.get("success_rate")
+                txt = f"— of {s['episodes']}" if rate is None else f"{rate:.2f} of {s['episodes']}"
+                cells.append(f"{txt:>{width}}")
+            lines.append(f"{'success rate, ' + st:38}" + "".join(cells))
+    lines += _format_paired(res)
     return "\n".join(lines)

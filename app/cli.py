@@ -258,10 +258,12 @@ def train(
     new_map_every: int = typer.Option(10, min=0, help="Fresh procedural map every N resets (0 = one map per env)."),
     checkpoint_every: int = typer.Option(20_000, min=1, help="Checkpoint interval [steps]."),
     init: Optional[Path] = typer.Option(None, help="Start from this saved agent's weights (fine-tune)."),
-    bc_episodes: int = typer.Option(0, min=0, help="PPO: first clone A* from this many demonstrations on the first stage (0 = off; beyond the paper)."),
+    bc_episodes: int = typer.Option(0, min=0, help="PPO: first clone the --bc-expert from this many demonstrations (per DAgger round) on the first stage (0 = off; beyond the paper)."),
     bc_noise: float = typer.Option(0.2, min=0.0, max=0.99, help="Chance a demonstration step drives a random action (DART), so the data shows recoveries."),
-    bc_epochs: int = typer.Option(4, min=1, help="Passes over the A* demonstrations."),
-    max_buffer_gb: float = typer.Option(4.0, min=0.01, help="Refuse a DQN replay buffer or A* demonstrations larger than this [GB]."),
+    bc_epochs: int = typer.Option(4, min=1, help="Passes over the demonstrations."),
+    bc_expert: str = typer.Option("astar", help="Who demonstrates: astar (whole map) or local (true slope a few metres ahead)."),
+    dagger_iters: int = typer.Option(0, min=0, help="DAgger rounds after the first demonstrations: the clone drives, the expert labels."),
+    max_buffer_gb: float = typer.Option(4.0, min=0.01, help="Refuse a DQN replay buffer or demonstrations larger than this [GB]."),
     torch_threads: int = typer.Option(1, min=1, help="Learner's torch threads (1 is fastest on a busy 2-core machine)."),
     set_: list[str] = typer.Option([], "--set", help="Env setting for every stage, e.g. --set depth.enabled=false (repeatable)."),
     hp: list[str] = typer.Option([], "--hp", help="Preset hyperparameter override, e.g. --hp ent_coef=0.05 (repeatable)."),
@@ -286,7 +288,8 @@ def train(
             + f" --checkpoint-every {checkpoint_every}" + "".join(f" --set {s}" for s in set_)
             + "".join(f" --hp {h}" for h in hp)
             + (f" --init {init}" if init else "")
-            + (f" --bc-episodes {bc_episodes} --bc-noise {bc_noise} --bc-epochs {bc_epochs}" if bc_episodes else "")
+            + (f" --bc-episodes {bc_episodes} --bc-noise {bc_noise} --bc-epochs {bc_epochs} --bc-expert {bc_expert}"
+               + (f" --dagger-iters {dagger_iters}" if dagger_iters else "") if bc_episodes else "")
             + (f" --max-buffer-gb {max_buffer_gb}" if max_buffer_gb != 4.0 else "")
         )
         spec = TrainSpec(
@@ -295,6 +298,7 @@ def train(
             new_map_every=new_map_every, checkpoint_every=checkpoint_every, command=command,
             overrides=parse_settings(set_), init=str(init) if init else "", torch_threads=torch_threads,
             hyper=parse_hyper(algo, preset, hp), bc_episodes=bc_episodes, bc_noise=bc_noise, bc_epochs=bc_epochs,
+            bc_expert=bc_expert, dagger_iters=dagger_iters,
             max_buffer_gb=max_buffer_gb,
         )
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
@@ -331,7 +335,7 @@ def train(
                      f"continue with `lunar-demo train --resume {s['out']}`")
             raise SystemExit(130)
     bc = summary.get("behaviour_cloning")
-    cloned = (f"cloned A* from {bc['episodes']} demonstrations ({bc['samples']} steps, final accuracy "
+    cloned = (f"cloned {bc.get('config', {}).get('expert', 'astar')} from {bc['episodes']} demonstrations ({bc['samples']} steps, final accuracy "
               f"{100 * bc['final']['accuracy']:.1f}%) in {bc['wall_s']:.0f} s; " if bc else "")
     human = cloned + (
         f"trained {summary['algo']} ({summary['preset']}, {summary['network']} network) for "
@@ -342,27 +346,67 @@ def train(
 
 
 # ------------------------------------------------------------------------- eval
+_AGENT_HELP = ("a saved agent folder, a shipped agent's name, astar (the paper's A*), astar-safe "
+               "(15° limit + slope cost), local (privileged local planner), straight (steers at the goal), "
+               "random, or astar+NAME (A* waypoints for agent NAME)")
+
+
+def _check_actions(actions: Optional[str], greedy: Optional[bool]) -> Optional[str]:
+    """--actions greedy|sampled|both, reconciled with --greedy/--sample (kept for old commands)."""
+    from agents.evaluate import ACTION_CHOICES
+
+    if actions is None:
+        return None if greedy is None else ("greedy" if greedy else "sampled")
+    if actions not in ACTION_CHOICES:
+        raise UserError(f"unknown --actions '{actions}'; use {', '.join(ACTION_CHOICES)}")
+    if greedy is not None and actions != ("greedy" if greedy else "sampled"):
+        raise UserError(f"--{'greedy' if greedy else 'sample'} contradicts --actions {actions}; give one of them")
+    return actions
+
+
+def _check_agent_spec(spec: str, what: str = "--agent") -> None:
+    """A bad agent name fails before any env is built, with the valid ones listed."""
+    from agents.evaluate import BUILTIN_AGENTS, resolve_agent_path
+    from agents.store import AgentError
+
+    if spec in BUILTIN_AGENTS:
+        return
+    try:
+        resolve_agent_path(spec[len("astar+"):] if spec.startswith("astar+") else spec)
+    except AgentError as exc:
+        raise UserError(f"{what}: {exc}") from None
+
+
 @app.command("eval")
 def eval_cmd(
-    agent: str = typer.Option(..., help="A saved agent folder, a shipped agent's name, astar, or random."),
+    agent: str = typer.Option(..., help=f"The agent: {_AGENT_HELP}."),
     stage: str = typer.Option("scene1", help="Stage to evaluate on."),
     episodes: int = typer.Option(200, min=1, help="Episodes (fixed seeds: seed, seed+1, …)."),
     seed: int = typer.Option(0, help="First episode seed; the same seeds give every agent the same tasks."),
     mode: str = typer.Option("physics", help="Dynamics: physics (measured slip) or kinematic."),
     small: bool = typer.Option(False, help="Use the stage's small variant."),
-    greedy: Optional[bool] = typer.Option(None, "--greedy/--sample", help="PPO: most likely action, or sample the policy (default: PPO samples, DQN is greedy)."),
+    episodes_per_map: int = typer.Option(4, min=1, help="Tasks per procedural map (SPEC: at most 4, so results spread over many maps)."),
+    stratify: bool = typer.Option(False, "--stratify", help="Also report success on 'clear' and 'hazard-crossing' tasks (straight rover-wide corridor steeper than θ_max or not)."),
+    actions: Optional[str] = typer.Option(None, help="Stochastic policies (PPO): greedy, sampled, or both (one report, same tasks, with a paired test). Default: PPO samples, DQN is greedy."),
+    greedy: Optional[bool] = typer.Option(None, "--greedy/--sample", help="Same as --actions greedy / --actions sampled."),
+    against: Optional[str] = typer.Option(None, help="A second agent run on the same tasks, for a paired comparison (McNemar's exact p)."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
 ) -> None:
     """Table 3's figures for one agent: success, path length, slip (measured and model), attitude."""
     from agents.evaluate import evaluate, format_eval
 
     _check_mode(mode)
+    acts = _check_actions(actions, greedy)
+    _check_agent_spec(agent)
+    if against:
+        _check_agent_spec(against, "--against")
 
     def prog(k: int, n: int, rec: dict) -> None:
         if k == n or k % max(1, n // 20) == 0:
             _log(f"eval: {k}/{n} episodes")
 
-    res = evaluate(agent, stage, episodes=episodes, seed=seed, mode=mode, small=small, progress=prog, greedy=greedy)
+    res = evaluate(agent, stage, episodes=episodes, seed=seed, mode=mode, small=small, progress=prog,
+                   episodes_per_map=episodes_per_map, stratify=stratify, actions=acts, against=against)
     _emit(res, as_json, format_eval(res))
 
 
@@ -374,7 +418,7 @@ def _parse_agents(text: str) -> dict[str, str]:
         spec = spec or name
         agents[name.strip()] = spec.strip()
     if not agents:
-        raise UserError("--agents needs at least one agent, e.g. ppo=PATH,dqn=PATH,astar")
+        raise UserError("--agents needs at least one agent, e.g. ppo=PATH,dqn=PATH,astar,local")
     return agents
 
 
@@ -390,12 +434,17 @@ def _parse_stages(text: str) -> list[str]:
 
 @app.command()
 def compare(
-    agents: str = typer.Option(..., help="name=PATH pairs and/or astar, random: ppo=PATH,dqn=PATH,astar"),
+    agents: str = typer.Option(..., help="Comma-separated name=SPEC pairs or specs, e.g. ppo=PATH,dqn=PATH,astar,local; "
+                               f"a spec is {_AGENT_HELP}."),
     stage: str = typer.Option("test1..test5", help="Stages: a list or a range like test1..test5."),
     episodes: int = typer.Option(10, min=1, help="Start/goal pairs per stage (the paper uses 10)."),
     seed: int = typer.Option(0, help="First seed; all agents get the same tasks."),
     mode: str = typer.Option("physics", help="Dynamics: physics or kinematic."),
     small: bool = typer.Option(False, help="Use the stages' small variants."),
+    episodes_per_map: int = typer.Option(4, min=1, help="Tasks per procedural map (SPEC: at most 4)."),
+    stratify: bool = typer.Option(False, "--stratify", help="Also report success on 'clear' and 'hazard-crossing' tasks."),
+    actions: Optional[str] = typer.Option(None, help="Stochastic policies (PPO): greedy, sampled, or both (each appears twice, 'NAME (greedy)' and 'NAME (sampled)')."),
+    greedy: Optional[bool] = typer.Option(None, "--greedy/--sample", help="Same as --actions greedy / --actions sampled."),
     plot: Optional[Path] = typer.Option(None, help="Write Figure 7/9-style PNGs into this folder."),
     run: Optional[Path] = typer.Option(None, help="A training run folder whose episodes.csv to plot (Figure 7)."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
@@ -410,8 +459,13 @@ def compare(
     bad = [s for s in sts if s not in stage_names()]
     if bad:
         raise UserError(f"unknown stage(s) {', '.join(bad)}; valid stages are: {', '.join(stage_names())}")
-    res = run_compare(_parse_agents(agents), sts, episodes=episodes, seed=seed, mode=mode, small=small,
-                      progress=_log, record_paths=plot is not None)
+    acts = _check_actions(actions, greedy)
+    specs = _parse_agents(agents)
+    for name, spec in specs.items():
+        _check_agent_spec(spec, f"--agents {name}")
+    res = run_compare(specs, sts, episodes=episodes, seed=seed, mode=mode, small=small, progress=_log,
+                      record_paths=plot is not None, episodes_per_map=episodes_per_map, stratify=stratify,
+                      actions=acts)
     detail = res.pop("_detail", None)
     if plot is not None:
         from agents.plots import plot_compare

@@ -1,0 +1,277 @@
+"""Reference agents that bracket what a learned agent should reach (SPEC, "Agents").
+
+* :class:`StraightAgent` (``straight``): steers at the goal from the state vector alone,
+  never looking at the terrain. The floor: a learned agent that does not clearly beat
+  it has not learned to avoid anything.
+* :class:`LocalPlannerAgent` (``local``): a privileged local planner. It reads the true
+  height map, but only ``lookahead_m`` ahead and within a fan of headings, about what
+  the lidar (180°, paper §3.2) and depth camera cover, so it is the ceiling for what
+  local sensing allows: a policy with a perfect hazard detector and no map.
+
+Both speak the env's Table-1 actions (``lunar_env.env.ACTIONS``: k < 5 drives at
+1 m/s, else 0.5 m/s; ω = [1, 0.5, 0, −0.5, −1][k % 5] rad/s) and have the evaluator's
+agent interface: ``reset(env, seed)``, ``act(obs, env) -> int``, ``name``.
+
+The local planner is stateless: its action is a function of the env's current state
+only (:func:`local_action`), so it can label any state an expert never drove into,
+as DAgger needs (behaviour cloning from it: ``LocalPlannerAgent().act(obs, env)``).
+"""
+
+from __future__ import annotations
+
+import math
+import weakref
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from lunar_env.env import ACTIONS
+from lunar_env.terrain import HeightMap
+
+from .stratify import slope_map
+
+__all__ = [
+    "LocalDecision",
+    "LocalPlannerAgent",
+    "LocalPlannerConfig",
+    "StraightAgent",
+    "local_action",
+    "local_decision",
+    "steer_action",
+]
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def _action(v: float, w: float) -> int:
+    return ACTIONS.index((v, w))
+
+
+def steer_action(err_rad: float, slow: bool = False, hard_rad: float = 0.25, soft_rad: float = 0.06) -> int:
+    """The Table-1 action that turns toward a heading ``err_rad`` to the left (+) or right.
+
+    One control step (0.2 s) turns 0.2 rad at |ω| = 1 and 0.1 rad at 0.5: beyond
+    ``hard_rad`` the hardest turn, beyond ``soft_rad`` the half turn, else straight on.
+
+    Args:
+        err_rad: [rad] desired heading minus the rover's, wrapped to [−π, π).
+        slow: drive at 0.5 m/s (half the turn radius) instead of 1 m/s.
+    """
+    a = abs(err_rad)
+    w = 1.0 if a > hard_rad else 0.5 if a > soft_rad else 0.0
+    return _action(0.5 if slow else 1.0, math.copysign(w, err_rad) if w else 0.0)
+
+
+class StraightAgent:
+    """Steers at the goal from the state vector only (``obs["state"][0]`` = heading error / π).
+
+    It never reads the terrain, so it is the floor every other agent must clearly beat:
+    it succeeds exactly where nothing is in the way.
+    """
+
+    name = "straight"
+
+    def reset(self, env: Any = None, seed: int | None = None) -> None:
+        pass
+
+    def act(self, obs: Any, env: Any = None) -> int:
+        return steer_action(float(obs["state"][0]) * math.pi)
+
+
+# ------------------------------------------------------------------ local planner
+@dataclass(frozen=True)
+class LocalPlannerConfig:
+    """What the privileged local planner sees and how it chooses."""
+
+    # About what the sensors resolve: the depth camera reaches 10 m but its pixels
+    # mostly see the first 2 m; the lidar scans a plane.
+    lookahead_m: float = 3.0  # [m] how far ahead each candidate path is checked
+    # Half the rover's width (0.43 m / 2) plus a margin for drift and the heading steps.
+    half_width_m: float = 0.35  # [m] half-width of the corridor checked along each path
+    # Below the 20° attitude limit (RewardConfig.theta_max): a wheel base on a 15° cell
+    # slope can pitch past 20° on the lunar surface's bumps, and attitude climbs from
+    # under 10° to over 20° within ~0.4 m at a fresh crater's wall.
+    max_slope_deg: float = 15.0  # [deg] a candidate whose corridor is steeper is discarded
+    fan_deg: float = 60.0  # [deg] candidate headings within ± this of the rover's heading
+    step_deg: float = 5.0  # [deg] spacing of the candidate headings
+    # Each candidate is "turn at this radius until on the heading, then straight": the
+    # rover cannot turn on the spot (Table 1's slowest arc has a 0.5 m radius).
+    turn_radius_m: float = 0.75  # [m]
+    hard_turn_rad: float = 0.8  # [rad] turn at 0.5 m/s (radius 0.5 m) when the chosen heading is this far off
+    slow_near_m: float = 1.5  # [m] also 0.5 m/s when the corridor straight ahead is blocked this close
+    # The map's edge is a hazard too: the env ends the episode 0.5 m from it.
+    edge_margin_m: float = 1.0  # [m]
+    # Slight preference for the current heading among equally goal-ward candidates, so
+    # the rover does not dither between two sides of an obstacle.
+    turn_weight: float = 0.1  # [-] score = |heading − goal bearing| + this · |heading − rover heading|
+
+    def __post_init__(self) -> None:
+        for f in ("lookahead_m", "max_slope_deg", "step_deg", "turn_radius_m"):
+            if not getattr(self, f) > 0:
+                raise ValueError(f"LocalPlannerConfig.{f} must be positive, got {getattr(self, f)}")
+        for f in ("half_width_m", "fan_deg", "hard_turn_rad", "slow_near_m", "edge_margin_m", "turn_weight"):
+            if not getattr(self, f) >= 0:
+                raise ValueError(f"LocalPlannerConfig.{f} must be ≥ 0, got {getattr(self, f)}")
+        if self.fan_deg > 180:
+            raise ValueError(f"LocalPlannerConfig.fan_deg must be at most 180, got {self.fan_deg}")
+
+
+class LocalDecision(NamedTuple):
+    """What :func:`local_decision` chose, and why (for tests, plots and debugging)."""
+
+    action: int  # the Table-1 action
+    heading_err_rad: float  # chosen heading minus the rover's
+    goal_err_rad: float  # goal bearing minus the rover's
+    feasible: bool  # some candidate's corridor was below max_slope_deg
+    corridor_max_deg: float  # max slope along the chosen candidate
+    offsets_rad: np.ndarray  # (K,) the candidate headings relative to the rover's
+    max_slope_deg: np.ndarray  # (K,) each candidate's corridor max slope (inf off the map)
+
+
+# Corridor slope per (map, half-width): the map's slope dilated by a disc of the
+# corridor's half-width, so the max along a path's centre line is the max over its
+# corridor. Weakly keyed by the HeightMap (identity), computed once per map.
+_CORRIDOR_CACHE: "weakref.WeakKeyDictionary[HeightMap, dict[float, np.ndarray]]" = weakref.WeakKeyDictionary()
+
+
+def corridor_slope(hm: HeightMap, half_width_m: float) -> np.ndarray:
+    """[deg] max slope within ``half_width_m`` of each cell (cached per map and width)."""
+    per = _CORRIDOR_CACHE.setdefault(hm, {})
+    out = per.get(half_width_m)
+    if out is None:
+        from scipy.ndimage import maximum_filter
+
+        r = half_width_m / hm.cell
+        k = int(math.floor(r + 1e-9))
+        off = np.arange(-k, k + 1)
+        disc = (off[:, None] ** 2 + off[None, :] ** 2) <= r * r + 1e-9
+        out = maximum_filter(slope_map(hm), footprint=disc, mode="nearest") if k else slope_map(hm).copy()
+        out.setflags(write=False)
+        per[half_width_m] = out
+    return out
+
+
+_SHAPES: dict[tuple[LocalPlannerConfig, float], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+
+def _candidates(cfg: LocalPlannerConfig, cell: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Candidate offsets (K,), sample points in the rover frame (K, N, 2), their arc length (N,)."""
+    key = (cfg, cell)
+    got = _SHAPES.get(key)
+    if got is not None:
+        return got
+    n_side = int(math.floor(cfg.fan_deg / cfg.step_deg + 1e-9))
+    offs = np.radians(np.arange(-n_side, n_side + 1) * cfg.step_deg)
+    ds = min(cell, 0.25)
+    s = np.arange(1, int(math.ceil(cfg.lookahead_m / ds)) + 1) * ds  # [m] along each path
+    R = cfg.turn_radius_m
+    pts = np.empty((len(offs), len(s), 2))
+    for k, d in enumerate(offs):
+        arc = abs(d) * R  # turn at radius R through |d|, then straight on
+        sg = 1.0 if d >= 0 else -1.0
+        on_arc = s <= arc
+        phi = np.where(on_arc, s / R, abs(d))
+        # On the arc: centre at (0, ±R) in (forward, left).
+        xa = R * np.sin(phi)
+        ya = sg * R * (1.0 - np.cos(phi))
+        rest = np.maximum(s - arc, 0.0)
+        pts[k, :, 0] = xa + rest * math.cos(d)
+        pts[k, :, 1] = ya + rest * math.sin(d)
+    got = (offs, pts, s)
+    _SHAPES[key] = got
+    return got
+
+
+def local_decision(env: Any, cfg: LocalPlannerConfig = LocalPlannerConfig()) -> LocalDecision:
+    """The local planner's choice for the env's current state (no memory of earlier steps).
+
+    Each candidate heading (``fan_deg`` either side of the rover's, every ``step_deg``)
+    is a path: turn at ``turn_radius_m`` onto it, then straight, ``lookahead_m`` long
+    (cut off just past the goal). Its score is the max slope of the true map within
+    ``half_width_m`` of the path. Of the candidates not steeper than ``max_slope_deg``
+    (and clear of the map's edge) the one closest to the goal's bearing wins; when none
+    is, the one with the gentlest mean slope (the way out of a hazard). The rover drives
+    at 0.5 m/s when the chosen heading is more than ``hard_turn_rad`` off or the path
+    straight ahead is blocked within ``slow_near_m``, else at 1 m/s.
+    """
+    env = getattr(env, "unwrapped", env)
+    hm = env.hm
+    st = env.state_rover
+    if hm is None or st is None:
+        raise RuntimeError("local planner: call env.reset() first")
+    x, y, yaw = float(st.position[0]), float(st.position[1]), float(st.yaw)
+    gx, gy = float(env.goal[0]), float(env.goal[1])
+    goal_err = _wrap(math.atan2(gy - y, gx - x) - yaw)
+    dist = math.hypot(gx - x, gy - y)
+
+    offs, pts, s = _candidates(cfg, hm.cell)
+    c, sn = math.cos(yaw), math.sin(yaw)
+    wx = x + pts[..., 0] * c - pts[..., 1] * sn
+    wy = y + pts[..., 0] * sn + pts[..., 1] * c
+    i, j = hm.index_of_xy(wx, wy)
+    slope = corridor_slope(hm, cfg.half_width_m)[j, i].astype(np.float64)
+    slope[~hm.contains(wx, wy, cfg.edge_margin_m)] = np.inf
+    # Ground beyond the goal does not matter (the episode ends there).
+    slope[:, s > dist + cfg.half_width_m] = 0.0
+    worst = slope.max(axis=1)
+    ok = worst <= cfg.max_slope_deg
+    bearing = np.abs((goal_err - offs + np.pi) % (2 * np.pi) - np.pi)
+    score = bearing + cfg.turn_weight * np.abs(offs)
+    if ok.any():
+        k = int(np.argmin(np.where(ok, score, np.inf)))
+    else:
+        # Boxed in (or already on steep ground): the gentlest way on, goal-ward on ties.
+        mean = np.where(np.isfinite(slope), slope, 90.0).mean(axis=1)
+        k = int(np.argmin(mean + 1e-3 * score))
+    err = float(offs[k])
+    ahead = int(np.argmin(np.abs(offs)))
+    blocked = np.flatnonzero(slope[ahead] > cfg.max_slope_deg)
+    near = len(blocked) > 0 and s[blocked[0]] <= cfg.slow_near_m
+    slow = abs(err) > cfg.hard_turn_rad or near or not ok.any()
+    return LocalDecision(
+        action=steer_action(err, slow=slow),
+        heading_err_rad=err,
+        goal_err_rad=goal_err,
+        feasible=bool(ok.any()),
+        corridor_max_deg=float(worst[k]),
+        offsets_rad=offs,
+        max_slope_deg=worst,
+    )
+
+
+def local_action(env: Any, cfg: LocalPlannerConfig = LocalPlannerConfig()) -> int:
+    """The local planner's Table-1 action for the env's current state (an expert label)."""
+    return local_decision(env, cfg).action
+
+
+class LocalPlannerAgent:
+    """Privileged local planner: the true slope ``lookahead_m`` ahead, a fan of headings.
+
+    Stateless (:func:`local_action`), so ``act`` is a valid expert label at any rover
+    state, including ones it would never have driven into.
+
+    Args:
+        cfg: a :class:`LocalPlannerConfig`; keyword arguments override its fields, e.g.
+            ``LocalPlannerAgent(lookahead_m=2.0)``.
+    """
+
+    name = "local"
+
+    def __init__(self, cfg: LocalPlannerConfig | None = None, **overrides: Any) -> None:
+        import dataclasses
+
+        self.cfg = dataclasses.replace(cfg or LocalPlannerConfig(), **overrides)
+
+    def reset(self, env: Any, seed: int | None = None) -> None:
+        env = getattr(env, "unwrapped", env)
+        if env.hm is not None:  # precompute the map's corridor slope before the first step
+            corridor_slope(env.hm, self.cfg.half_width_m)
+
+    def act(self, obs: Any, env: Any) -> int:
+        return local_action(env, self.cfg)
+
+    def decide(self, env: Any) -> LocalDecision:
+        return local_decision(env, self.cfg)

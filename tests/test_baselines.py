@@ -1,0 +1,197 @@
+"""Reference agents: straight (the floor), local (privileged local planner), the two A*s."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from agents.astar import PAPER_ASTAR, SAFE_ASTAR, TraversabilityConfig, plan
+from agents.baselines import (
+    LocalPlannerAgent,
+    LocalPlannerConfig,
+    StraightAgent,
+    local_action,
+    local_decision,
+    steer_action,
+)
+from agents.evaluate import AStarFollower, evaluate, make_agent
+from lunar_env.config import RewardConfig
+from lunar_env.env import ACTIONS, LunarRoverEnv
+from lunar_env.procedural import crater_profile
+from lunar_env.terrain import from_function
+
+from .conftest import make_env
+
+CRATER_XY = (8.0, 0.0)
+CRATER_D = 5.0  # [m] a fresh crater: 1 m deep, walls up to ~45°
+
+
+def crater_map(cx: float = CRATER_XY[0], cy: float = CRATER_XY[1], d: float = CRATER_D, size: float = 40.0):
+    """Flat 40 m map with one fresh crater (Fassett & Thomson profile, procedural.crater_profile)."""
+
+    def fn(x, y):
+        r = np.hypot(x - cx, y - cy) / (d / 2)
+        return crater_profile(r, depth=0.2 * d, rim=0.04 * d, floor_ratio=0.2, flank_exponent=3.0, flank_extent=2.0)
+
+    return from_function(size, 0.25, fn)
+
+
+def drive(env, agent, start, goal, seed: int = 0):
+    obs, info = env.reset(seed=seed, options={"start": start, "goal": goal})
+    agent.reset(env, seed)
+    while True:
+        obs, _, term, trunc, info = env.step(agent.act(obs, env))
+        if term or trunc:
+            return info, np.array(env.path)
+
+
+# ------------------------------------------------------------------- steering
+def test_steer_action_speaks_table_1():
+    assert ACTIONS[steer_action(0.0)] == (1.0, 0.0)
+    assert ACTIONS[steer_action(0.1)] == (1.0, 0.5)
+    assert ACTIONS[steer_action(-0.1)] == (1.0, -0.5)
+    assert ACTIONS[steer_action(1.0)] == (1.0, 1.0)
+    assert ACTIONS[steer_action(-1.0, slow=True)] == (0.5, -1.0)
+
+
+def test_straight_reaches_goals_on_flat_ground():
+    res = evaluate("straight", "scene1", episodes=3, seed=0, mode="physics", small=True)
+    assert res["agent"] == "straight" and res["actions"] == "planner"
+    assert res["success_rate"] == 1.0, res["failures"]
+
+
+# --------------------------------------------------------------- local planner
+@pytest.mark.parametrize("mode", ["kinematic", "physics"])
+def test_local_avoids_a_single_crater_where_straight_fails(mode):
+    hm = crater_map()
+    start, goal = (0.0, 0.0, 0.0), (16.0, 0.0)  # the crater sits on the line, halfway
+    env = make_env(hm, mode=mode, max_steps=200)
+    try:
+        info, _ = drive(env, StraightAgent(), start, goal)
+        assert info["termination"] == "attitude"  # straight into the crater
+        info, path = drive(env, LocalPlannerAgent(), start, goal)
+        assert info["termination"] == "goal"
+        # It went round: never over the crater's bowl (rim radius 2.5 m).
+        d = np.hypot(path[:, 0] - CRATER_XY[0], path[:, 1] - CRATER_XY[1])
+        assert d.min() > 0.5 * CRATER_D
+        assert max(abs(info["pitch_deg"]), abs(info["roll_deg"])) < 10.0
+    finally:
+        env.close()
+
+
+def test_local_action_is_a_function_of_the_state_only():
+    """An expert label at any state, also ones it never drove into (DAgger)."""
+    env = make_env(crater_map(), mode="kinematic")
+    obs, _ = env.reset(seed=0, options={"start": (0.0, 0.0, 0.0), "goal": (16.0, 0.0)})
+    rng = np.random.default_rng(0)
+    for _ in range(15):  # somewhere a random driver took it
+        obs, *_ = env.step(int(rng.integers(10)))
+    a = LocalPlannerAgent().act(obs, env)
+    assert a == local_action(env) == LocalPlannerAgent().act(obs, env)  # fresh agents agree
+    assert a in range(len(ACTIONS))
+
+    # Facing the crater with its steep wall 1.25 m ahead, goal beyond it: swerve, and
+    # slowly (the wall is within slow_near_m).
+    env.reset(seed=0, options={"start": (4.0, 0.0, 0.0), "goal": (16.0, 0.0)})
+    d = local_decision(env)
+    v, w = ACTIONS[d.action]
+    assert d.feasible and abs(d.heading_err_rad) > math.radians(20) and w != 0.0
+    assert v == 0.5
+    # Facing away from the goal on open ground: turn toward it, hardest turn.
+    env.reset(seed=0, options={"start": (-10.0, 10.0, math.pi / 2), "goal": (-10.0, -5.0)})
+    v, w = ACTIONS[local_action(env)]
+    assert abs(w) == 1.0
+    env.close()
+
+
+def test_local_planner_settings_are_validated_and_override():
+    with pytest.raises(ValueError, match="lookahead_m"):
+        LocalPlannerConfig(lookahead_m=0.0)
+    with pytest.raises(ValueError, match="fan_deg"):
+        LocalPlannerConfig(fan_deg=270.0)
+    agent = LocalPlannerAgent(lookahead_m=2.0)
+    assert agent.cfg.lookahead_m == 2.0 and agent.name == "local"
+
+
+@pytest.mark.slow
+def test_local_reaches_most_scene2_goals():
+    # A previous ad-hoc local planner reached 90 % of held-out scene2 goals; this one
+    # 87.5 % (seed 1000) and 92.5 % (seed 2000) of 40 in physics mode when written.
+    res = evaluate("local", "scene2", episodes=8, seed=3000, mode="physics", stratify=True)
+    assert res["success_rate"] >= 0.75, res["failures"]
+
+
+# ---------------------------------------------------------------------- A*s
+def mound_map(slope_deg: float = 17.0):
+    """Flat 40 m map with a flat-topped mound, flanks at ``slope_deg``, across y ∈ [-4, 4] at x = 0."""
+    g = math.tan(math.radians(slope_deg))
+
+    def fn(x, y):
+        d = np.hypot(x, np.maximum(np.abs(y) - 4.0, 0.0))  # distance from the segment x = 0, |y| ≤ 4
+        return np.minimum(0.6, g * np.maximum(2.5 - d, 0.0))
+
+    return from_function(40.0, 0.25, fn)
+
+
+def test_paper_astar_crosses_a_17_degree_mound_and_safe_goes_round():
+    assert PAPER_ASTAR.max_slope_deg == RewardConfig().theta_max == 20.0 and PAPER_ASTAR.slope_cost == 0.0
+    assert SAFE_ASTAR.max_slope_deg == TraversabilityConfig().max_slope_deg == 15.0 and SAFE_ASTAR.slope_cost > 0
+    hm = mound_map()
+    assert 16.0 < float(hm.slope_deg().max()) < 18.0
+    paper = plan(hm, (-10.0, 0.0), (10.0, 0.0), PAPER_ASTAR)
+    safe = plan(hm, (-10.0, 0.0), (10.0, 0.0), SAFE_ASTAR)
+    assert paper.length_m == pytest.approx(20.0, abs=0.01)  # straight over it
+    assert safe.length_m > 22.0
+    assert np.abs(safe.waypoints[:, 1]).max() > 6.5  # round the mound's end (|y| ≤ 4 + 2.5 m)
+
+
+def test_both_astars_drive_their_plans_over_and_round_the_mound():
+    # The slope-cost follower goes waypoint by waypoint (it once circled its first one).
+    hm = mound_map()
+    env = make_env(hm, max_steps=200)
+    try:
+        over = drive(env, make_agent("astar", env), (-10.0, 0.0, 0.0), (10.0, 0.0))
+        round_ = drive(env, make_agent("astar-safe", env), (-10.0, 0.0, 0.0), (10.0, 0.0))
+    finally:
+        env.close()
+    assert over[0]["termination"] == round_[0]["termination"] == "goal"
+    assert np.abs(over[1][:, 1]).max() < 1.0  # straight over the top
+    assert np.abs(round_[1][:, 1]).max() > 6.0  # round the end
+    i, j = hm.index_of_xy(round_[1][:, 0], round_[1][:, 1])
+    assert hm.slope_deg()[j, i].max() < 15.0
+
+
+def test_make_agent_resolves_every_built_in(flat_map):
+    env = make_env(flat_map)
+    a, s = make_agent("astar", env), make_agent("astar-safe", env)
+    assert isinstance(a, AStarFollower) and a.name == "astar" and a.inner.cfg == PAPER_ASTAR
+    assert isinstance(s, AStarFollower) and s.name == "astar-safe" and s.inner.cfg == SAFE_ASTAR
+    assert AStarFollower().name == "astar"  # the viewer's A*: the paper's, drawn as "astar"
+    assert isinstance(make_agent("straight", env), StraightAgent)
+    assert isinstance(make_agent("local", env), LocalPlannerAgent)
+    with pytest.raises(ValueError, match="astar-safe, local, straight, random"):
+        make_agent("no_such_agent", env)
+
+
+def test_both_astars_reach_the_goal_on_scene1():
+    env = LunarRoverEnv("scene1", mode="kinematic")
+    res = {}
+    for spec in ("astar", "astar-safe"):
+        agent = make_agent(spec, env)
+        causes = []
+        for seed in range(3):
+            info, _ = drive_seeded(env, agent, seed)
+            causes.append(info["termination"])
+        res[spec] = causes
+    assert res == {"astar": ["goal"] * 3, "astar-safe": ["goal"] * 3}
+
+
+def drive_seeded(env, agent, seed: int):
+    obs, info = env.reset(seed=seed)
+    agent.reset(env, seed)
+    while True:
+        obs, _, term, trunc, info = env.step(agent.act(obs, env))
+        if term or trunc:
+            return info, np.array(env.path)
