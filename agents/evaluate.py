@@ -104,7 +104,8 @@ def valid_agents_text() -> str:
 
     shipped = ", ".join(sorted(list_agents(shipped_agents_dir()))) or "none shipped yet"
     return (f"built in: {', '.join(BUILTIN_AGENTS)}; shipped: {shipped}; a folder with agent.json; "
-            "or astar+NAME (A* waypoints for a trained agent NAME)")
+            "or astar+NAME (A* waypoints for a trained agent NAME), flatdepth+AGENT (AGENT sees only "
+            "flat-ground depth frames: the causal check that it steers by its camera)")
 
 
 def resolve_agent_path(spec: str) -> Path:
@@ -124,7 +125,12 @@ def resolve_agent_path(spec: str) -> Path:
 def make_agent(spec: str, env, seed: int = 0, greedy: bool | None = None):
     """An agent from a spec: a built-in (``astar``, ``astar-safe``, ``local``, ``straight``,
     ``random``), a saved-agent folder or a shipped name, or ``astar+AGENT``: A* waypoints
-    with that agent as the local planner."""
+    with that agent as the local planner, or ``flatdepth+AGENT``: AGENT fed flat-ground depth
+    frames (agents/probes.py)."""
+    if spec.startswith("flatdepth+"):
+        from .probes import FlatDepthAgent
+
+        return FlatDepthAgent(make_agent(spec[len("flatdepth+"):], env, seed, greedy=greedy))
     if spec == "astar":
         return AStarFollower()
     if spec == "astar-safe":

@@ -40,7 +40,8 @@ class FlatDepthAgent:
     def __init__(self, inner: Any, name: str | None = None) -> None:
         self.inner = inner
         self.name = name or f"flatdepth+{getattr(inner, 'name', 'agent')}"
-        self.greedy = getattr(inner, "greedy", None)
+        # the policy whose greedy/sampled choice the evaluator sets (agents/evaluate.py)
+        self.policy = getattr(inner, "policy", inner)
         self._frame: np.ndarray | None = None
         self._key: Any = None
 

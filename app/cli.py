@@ -369,6 +369,8 @@ def _check_agent_spec(spec: str, what: str = "--agent") -> None:
     from agents.evaluate import BUILTIN_AGENTS, resolve_agent_path
     from agents.store import AgentError
 
+    while spec.startswith("flatdepth+"):
+        spec = spec[len("flatdepth+"):]
     if spec in BUILTIN_AGENTS:
         return
     try:

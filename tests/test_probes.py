@@ -44,3 +44,24 @@ def test_wrapper_replaces_depth_only():
         assert last["depth"].shape == obs["depth"].shape and (last["depth"] == frame).all()
         obs, *_ = env.step(a)
     env.close()
+
+
+def test_flatdepth_agents_resolve_and_evaluate_through_the_cli():
+    import json
+
+    from typer.testing import CliRunner
+
+    from agents.evaluate import make_agent, stochastic_policy
+    from app.cli import app
+
+    env = LunarRoverEnv("scene1", small=True)
+    agent = make_agent("flatdepth+ppo_scene1", env, greedy=True)
+    assert isinstance(agent, FlatDepthAgent) and stochastic_policy(agent) is agent.policy
+    env.close()
+    r = CliRunner().invoke(app, ["eval", "--agent", "flatdepth+ppo_scene1", "--stage", "scene1", "--small",
+                                 "--episodes", "1", "--mode", "kinematic", "--json"])
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.stdout)["agent"] == "flatdepth+ppo_scene1"
+    bad = CliRunner().invoke(app, ["eval", "--agent", "flatdepth+nope", "--stage", "scene1", "--small"])
+    # refused before any env is built, naming the bad part (the CLI entry point exits 2 on it)
+    assert bad.exit_code != 0 and "nope" in str(bad.exception) and "flatdepth+AGENT" in str(bad.exception)
