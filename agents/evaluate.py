@@ -153,11 +153,48 @@ def make_agent(spec: str, env, seed: int = 0, greedy: bool | None = None):
         from .hierarchical import WaypointPolicyAgent
 
         folder = resolve_agent_path(spec[len("astar+"):])
-        inner = load_policy(folder, env.observation_space, env.action_space, name=folder.name, greedy=greedy)
-        return WaypointPolicyAgent(inner, name=f"astar+{folder.name}")
+        return WaypointPolicyAgent(_load_for(folder, env, greedy), name=f"astar+{folder.name}")
 
-    folder = resolve_agent_path(spec)
-    return load_policy(folder, env.observation_space, env.action_space, name=folder.name, greedy=greedy)
+    return _load_for(resolve_agent_path(spec), env, greedy)
+
+
+class AttitudeStateAgent:
+    """A policy trained with ``state_attitude`` (6-d state) driving an env with the paper's 4-d state.
+
+    It appends pitch / θ_max and roll / φ_max from the rover's state, exactly as the env
+    does with ``state_attitude`` on, so every agent of a comparison shares one env.
+    """
+
+    def __init__(self, policy: PolicyAgent) -> None:
+        self.policy = policy
+        self.name = policy.name
+        self.greedy = policy.greedy
+
+    def reset(self, env, seed: int | None = None) -> None:
+        self.policy.reset(env, seed)
+
+    def act(self, obs, env) -> int:
+        st, r = env.state_rover, env.cfg.reward
+        extra = np.clip(np.array([st.pitch_deg / r.theta_max, st.roll_deg / r.phi_max], np.float32), -2.0, 2.0)
+        return self.policy.act({**obs, "state": np.concatenate([obs["state"], extra])}, env)
+
+
+def _load_for(folder: Path, env, greedy: bool | None):
+    """A saved policy for ``env``; one trained with pitch and roll in its state is adapted to a 4-d one."""
+    from .store import load_policy, read_agent_info
+
+    space = env.observation_space
+    want = read_agent_info(folder).get("observation_space", {}).get("state", {}).get("shape")
+    if want == [6] and space["state"].shape == (4,):
+        import gymnasium as gym
+
+        st = space["state"]
+        six = gym.spaces.Box(np.concatenate([st.low, [-2.0, -2.0]]).astype(np.float32),
+                             np.concatenate([st.high, [2.0, 2.0]]).astype(np.float32), dtype=np.float32)
+        pol = load_policy(folder, gym.spaces.Dict({**space.spaces, "state": six}), env.action_space,
+                          name=folder.name, greedy=greedy)
+        return AttitudeStateAgent(pol)
+    return load_policy(folder, space, env.action_space, name=folder.name, greedy=greedy)
 
 
 def stochastic_policy(agent) -> Optional[PolicyAgent]:

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import csv
+
+import numpy as np
 import json
 import pickle
 import threading
@@ -116,3 +118,21 @@ def _batch(agent, obs):
     policy = agent.model.policy
     t, _ = policy.obs_to_tensor(obs)
     return t, th.zeros(1, dtype=th.long)
+
+
+def test_a_state_attitude_agent_drives_a_paper_state_env_as_it_drives_its_own(tmp_path):
+    from agents.evaluate import AttitudeStateAgent, make_agent, run_episode
+    from agents.store import load_policy
+    from lunar_env.env import LunarRoverEnv
+
+    train(_spec(tmp_path, "att", timesteps=64, overrides={"state_attitude": True}))
+    e4 = LunarRoverEnv("scene2", small=True)
+    e6 = LunarRoverEnv("scene2", small=True, overrides={"state_attitude": True})
+    adapted = make_agent(str(tmp_path / "att"), e4, greedy=True)
+    assert isinstance(adapted, AttitudeStateAgent)
+    own = load_policy(tmp_path / "att", e6.observation_space, e6.action_space, greedy=True)
+    a = run_episode(e4, adapted, seed=3, map_seed=11, record_path=True)
+    b = run_episode(e6, own, seed=3, map_seed=11, record_path=True)
+    assert np.array_equal(a["path"], b["path"]) and a["termination"] == b["termination"]
+    e4.close()
+    e6.close()
