@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import csv
-
-import numpy as np
 import json
 import pickle
 import threading
 
+import numpy as np
 import pytest
 import torch as th
 
@@ -86,8 +85,6 @@ def test_a_shared_extractor_seeds_separate_actor_and_critic_extractors(tmp_path)
 
 
 def test_a_paper_state_parent_seeds_a_state_attitude_child_that_acts_alike(tmp_path):
-    import numpy as np
-
     from agents.store import load_policy
     from lunar_env.env import LunarRoverEnv
 
