@@ -34,6 +34,8 @@ import numpy as np
 import yaml
 from stable_baselines3.common.callbacks import BaseCallback
 
+from curricula import TRAIN_STAGES
+
 from .algos import ALGO_CLASSES, make_model, preset, transition_bytes
 from .metrics import EPISODE_KEYS, EpisodeStats
 from .store import atomic_save_model, atomic_write_text, git_revision, save_policy
@@ -48,7 +50,7 @@ class TrainSpec:
     """What ``lunar-demo train`` was asked to do (saved in the run folder)."""
 
     algo: str = "ppo"
-    stages: list[str] = field(default_factory=lambda: ["scene1", "scene2", "scene3"])
+    stages: list[str] = field(default_factory=lambda: list(TRAIN_STAGES))
     timesteps: int = 100_000  # total env steps over all stages
     preset: str = "fast"
     network: Optional[str] = None  # override the preset's network ("paper" | "light")

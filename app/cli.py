@@ -15,6 +15,8 @@ from typing import Any, Optional
 
 import typer
 
+from curricula import TRAIN_STAGES
+
 app = typer.Typer(
     name="lunar-demo",
     help="Learning-based lunar rover path planning lab (Yu et al., Sensors 2021): "
@@ -163,7 +165,7 @@ def _format_stats(s: dict[str, Any]) -> str:
 @terrain_app.callback()
 def terrain(
     ctx: typer.Context,
-    stage: str = typer.Option("scene2", help="Curriculum stage whose terrain recipe to use (scene1-3, test1-5)."),
+    stage: str = typer.Option("scene2", help="Curriculum stage whose terrain recipe to use (scene1, hazards, scene2, scene3, test1-5)."),
     seed: int = typer.Option(0, help="Procedural seed."),
     dem: Optional[Path] = typer.Option(None, help="Read this real DEM (GeoTIFF, PDS3 .IMG/.LBL, ISIS3 .cub, .npy+sidecar) instead."),
     small: bool = typer.Option(False, help="Use the stage's small variant."),
@@ -243,7 +245,7 @@ def _split(csv_text: str) -> list[str]:
 @app.command()
 def train(
     algo: str = typer.Option("ppo", help="ppo or dqn."),
-    stages: str = typer.Option("scene1,scene2,scene3", help="Curriculum stages, in order."),
+    stages: str = typer.Option(",".join(TRAIN_STAGES), help="Curriculum stages, in order."),
     timesteps: int = typer.Option(100_000, min=0, help="Total env steps over all stages (0 with --bc-episodes: clone only)."),
     preset: str = typer.Option("fast", help="Hyperparameters: paper (Tables 2/4) or fast (CPU minutes)."),
     network: Optional[str] = typer.Option(None, help="Override the preset's network: paper or light."),
@@ -479,7 +481,7 @@ def compare(
 # ------------------------------------------------------------------------ serve
 @app.command()
 def serve(
-    stage: Optional[str] = typer.Option(None, help="Starting stage (scene1-3, test1-5); default scene2, or the DEM with --dem."),
+    stage: Optional[str] = typer.Option(None, help="Starting stage (scene1, hazards, scene2, scene3, test1-5); default scene2, or the DEM with --dem."),
     agent: str = typer.Option("auto", help="auto (a shipped agent, else A*), astar, random, teleop, a shipped agent's name, or a folder."),
     dem: Optional[Path] = typer.Option(None, help="A real DEM file (GeoTIFF, PDS3, ISIS3, .npy+sidecar) offered as the 'loaded DEM' stage."),
     port: int = typer.Option(8080, min=0, max=65535, help="TCP port (the next free one if taken)."),

@@ -33,6 +33,7 @@ from typing import Any, Callable, Optional
 
 import numpy as np
 
+from curricula import TRAIN_STAGES
 from lunar_env.config import ConfigError, EnvConfig, merge_overrides, validate
 
 log = logging.getLogger("lunar_demo.serve")
@@ -578,7 +579,7 @@ class LabSession:
         if stages == "current":
             st = ["scene3" if self.stage == DEM_STAGE else self.stage]
         elif stages == "curriculum":
-            st = ["scene1", "scene2", "scene3"]
+            st = list(TRAIN_STAGES)
         else:
             return self.say(f"unknown stages choice {stages!r}; use current or curriculum", "warn")
         try:

@@ -213,7 +213,7 @@ class ClientControls:
             self.timesteps = self._lock(gui.add_number("Timesteps", 20_000, min=64, max=5_000_000, step=64,
                                                        disabled=off, order=3))
             self.train_stages = self._lock(gui.add_dropdown("Train on", ("current", "curriculum"), disabled=off, order=4,
-                                                            hint="current: this stage; curriculum: scene1 → scene3"))
+                                                            hint="current: this stage; curriculum: scene1 → hazards → scene2 → scene3"))
             # On a 2-core laptop one env in the trainer's own process trains about as fast
             # as two worker processes (the gradient updates dominate) and needs ~0.7 GB less.
             self.n_envs = self._lock(gui.add_number("Parallel envs", 1 if (os.cpu_count() or 1) <= 2 else 2, min=1,

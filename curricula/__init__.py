@@ -18,6 +18,7 @@ from lunar_env.config import ConfigError, EnvConfig, merge_overrides, validate
 #: Training stages in curriculum order, then the generalisation test scenes (Figure 10).
 #: ``hazards`` (not in the paper) teaches swerving round isolated craters and rocks
 #: before scene2's cluttered ground.
+#: The training curriculum, in order (paper §4.5 plus the hazard course between scene1 and scene2).
 TRAIN_STAGES = ("scene1", "hazards", "scene2", "scene3")
 TEST_STAGES = ("test1", "test2", "test3", "test4", "test5")
 STAGES = TRAIN_STAGES + TEST_STAGES
