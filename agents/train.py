@@ -655,6 +655,25 @@ def train(spec: TrainSpec, resume: bool = False, progress: Optional[Callable[[di
         close_vec_env(vec, force=interrupted if "interrupted" in locals() else True)
 
 
+def training_throughput(stage: str = "scene2", mode: str = "physics", timesteps: int = 8192, preset_name: str = "fast",
+                        hyper: Optional[dict[str, Any]] = None, init: str = "", seed: int = 0,
+                        small: bool = False) -> dict[str, Any]:
+    """``lunar-demo bench --train``: env steps per second of a whole training recipe
+    (rollouts and PPO updates), measured by a real run of ``timesteps`` steps in a
+    temporary folder. The rate is over the learning loop only (start-up excluded).
+    """
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="lunar-bench-") as tmp:
+        spec = TrainSpec(stages=[stage], timesteps=int(timesteps), preset=preset_name, seed=seed, mode=mode, small=small,
+                         out=str(Path(tmp) / "run"), hyper=dict(hyper or {}), init=init,
+                         checkpoint_every=10**9, command="lunar-demo bench --train")
+        s = train(spec)
+    pcfg = preset(spec.algo, preset_name, **spec.hyper)
+    return {"stage": stage, "mode": mode, "preset": preset_name, "hyper": dict(hyper or {}), "init": init,
+            "timesteps": s["timesteps"], "n_envs": pcfg.n_envs, "steps_per_s": s["fps"], "wall_s": s["wall_s"]}
+
+
 def close_vec_env(vec, force: bool = False) -> None:
     """Close a (monitored) vec env; ``force`` terminates workers instead of asking them.
 

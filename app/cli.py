@@ -219,9 +219,14 @@ def bench(
     subproc: bool = typer.Option(True, help="Also measure SubprocVecEnv on all cores."),
     small: bool = typer.Option(False, help="Use the stages' small variants."),
     depth: bool = typer.Option(True, help="--no-depth: time with the depth camera off (light agents)."),
+    train_: bool = typer.Option(False, "--train", help="Instead: training steps/s of a PPO recipe (rollouts and updates), by a real run of --steps steps on each stage and mode."),
+    preset: str = typer.Option("fast", help="With --train: the preset."),
+    hp: list[str] = typer.Option([], "--hp", help="With --train: preset overrides, as for train (repeatable)."),
+    init: Optional[Path] = typer.Option(None, help="With --train: start from this agent (as for train)."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
 ) -> None:
-    """Control steps per second per mode and stage, cost of each part, memory, reset times."""
+    """Control steps per second per mode and stage, cost of each part, memory, reset times;
+    with --train, a training recipe's steps per second."""
     from curricula import stage_names
     from lunar_env.bench import format_table, run_bench
 
@@ -233,6 +238,24 @@ def bench(
     bad = [m for m in md if m not in ("physics", "kinematic")]
     if bad:
         raise UserError(f"unknown mode(s) {', '.join(bad)}; use physics and/or kinematic")
+    if train_:
+        from agents.train import training_throughput
+
+        hyper = parse_hyper("ppo", preset, hp)
+        if init is not None:
+            from agents.evaluate import resolve_agent_path
+
+            init = resolve_agent_path(str(init))
+        rows = []
+        for mode in md:
+            for stage in st:
+                _log(f"bench: training {preset} {' '.join(hp)} on {stage} ({mode}, {steps} steps)…")
+                rows.append(training_throughput(stage, mode, steps, preset, hyper, str(init or ""), small=small))
+        human = "\n".join(f"train {r['preset']} {' '.join(f'{k}={v}' for k, v in r['hyper'].items())} "
+                          f"{r['mode']} {r['stage']}: {r['steps_per_s']:.0f} steps/s with {r['n_envs']} envs "
+                          f"({r['timesteps']} steps, updates included)" for r in rows)
+        _emit({"train": rows}, as_json, human)
+        return
     report = run_bench(st, md, steps=steps, subproc=subproc, small=small, log=_log, depth=depth)
     _emit(report, as_json, format_table(report))
 

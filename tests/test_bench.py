@@ -33,3 +33,18 @@ def test_bench_rejects_unknown_stage():
     p = subprocess.run([sys.executable, "-m", "app.cli", "bench", "--stages", "moon9"],
                        capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert p.returncode == 2 and "moon9" in p.stderr and "scene1" in p.stderr
+
+
+def test_bench_train_measures_a_recipe_with_its_updates():
+    p = subprocess.run(
+        [sys.executable, "-m", "app.cli", "bench", "--train", "--stages", "scene1", "--small", "--modes", "kinematic",
+         "--steps", "256", "--hp", "n_steps=64", "--hp", "ent_coef=0", "--json"],
+        capture_output=True, text=True, cwd=ROOT, timeout=600,
+    )
+    assert p.returncode == 0, p.stderr
+    (row,) = json.loads(p.stdout)["train"]
+    assert row["timesteps"] >= 256 and row["steps_per_s"] > 0 and row["n_envs"] == 2
+    assert row["hyper"] == {"n_steps": 64, "ent_coef": 0.0} and row["mode"] == "kinematic"
+    bad = subprocess.run([sys.executable, "-m", "app.cli", "bench", "--train", "--stages", "scene1", "--hp", "nope=1"],
+                         capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert bad.returncode == 2 and "nope" in bad.stderr and "Traceback" not in bad.stderr
