@@ -15,12 +15,7 @@ from agents.algos import ALGO_CLASSES
 from agents.store import AgentError
 from agents.train import TrainSpec, train
 
-
-def _spec(tmp_path, name, **kw):
-    base = dict(algo="ppo", stages=["scene1"], timesteps=256, preset="fast", n_envs=1, seed=3,
-                out=str(tmp_path / name), small=True, checkpoint_every=10_000)
-    base.update(kw)
-    return TrainSpec(**base)
+from .test_agents import _spec
 
 
 def _returns(folder):
