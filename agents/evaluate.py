@@ -123,6 +123,14 @@ def resolve_agent_path(spec: str) -> Path:
 
 
 def make_agent(spec: str, env, seed: int = 0, greedy: bool | None = None):
+    """An agent from a spec (see :func:`_make_agent`), tagged with how it was made
+    (``agent.recipe``), so evaluation workers can make their own copy."""
+    agent = _make_agent(spec, env, seed, greedy)
+    agent.recipe = (spec, seed, greedy)
+    return agent
+
+
+def _make_agent(spec: str, env, seed: int = 0, greedy: bool | None = None):
     """An agent from a spec: a built-in (``astar``, ``astar-safe``, ``local``, ``straight``,
     ``random``), a saved-agent folder or a shipped name, or ``astar+AGENT``: A* waypoints
     with that agent as the local planner, or ``flatdepth+AGENT``: AGENT fed flat-ground depth
@@ -261,7 +269,7 @@ def run_episode(env, agent, seed: int, map_seed: Optional[int], options: Optiona
 
 def run_tasks(env, agents: dict[str, Any], episodes: int, seed: int = 0, episodes_per_map: int = 4,
               progress: Optional[Callable[[int, int, dict], None]] = None,
-              record_paths: bool = False) -> dict[str, list[dict[str, Any]]]:
+              record_paths: bool = False, workers: int = 1) -> dict[str, list[dict[str, Any]]]:
     """Every agent on the same ``episodes`` tasks; returns each agent's episode records.
 
     Task ``k`` resets with ``seed + k`` on procedural map ``EVAL_MAP_SEED_BASE + seed +
@@ -271,10 +279,18 @@ def run_tasks(env, agents: dict[str, Any], episodes: int, seed: int = 0, episode
         env: the env (its stage, mode and map recipe).
         agents: label → agent.
         progress: called ``(k + 1, episodes, first agent's record)`` after each task.
+        workers: processes to share the tasks (each builds its own env and agents from
+            ``env.cfg`` and the agents' recipes). Every task is seeded on its own and every
+            agent reseeds at each episode, so the records do not depend on the split.
     """
     if episodes_per_map < 1:
         raise ValueError(f"episodes_per_map must be at least 1, got {episodes_per_map}")
+    if workers < 1:
+        raise ValueError(f"workers must be at least 1, got {workers}")
     recs: dict[str, list[dict[str, Any]]] = {label: [] for label in agents}
+    if workers > 1 and episodes > 1:
+        return _run_tasks_in_workers(env, agents, episodes, seed, episodes_per_map, progress, record_paths,
+                                     min(workers, episodes), recs)
     procedural = env._fixed_map is None
     for k in range(episodes):
         ms = EVAL_MAP_SEED_BASE + seed + k // episodes_per_map if procedural else None
@@ -285,6 +301,52 @@ def run_tasks(env, agents: dict[str, Any], episodes: int, seed: int = 0, episode
             first = first or rec
         if progress:
             progress(k + 1, episodes, first)
+    return recs
+
+
+_WORKER: dict[str, Any] = {}
+
+
+def _worker_init(cfg, fixed_map, recipes: dict[Any, tuple], seed: int, episodes_per_map: int,
+                 record_paths: bool) -> None:
+    import signal
+
+    import torch
+
+    from lunar_env.env import LunarRoverEnv
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent stops the pool
+    torch.set_num_threads(1)
+    env = LunarRoverEnv(config=cfg, heightmap=fixed_map)
+    agents = {label: make_agent(spec, env, s, greedy=g) for label, (spec, s, g) in recipes.items()}
+    _WORKER.update(env=env, agents=agents, seed=seed, epm=episodes_per_map, record=record_paths)
+
+
+def _worker_task(k: int) -> dict[Any, dict[str, Any]]:
+    w = _WORKER
+    env = w["env"]
+    ms = EVAL_MAP_SEED_BASE + w["seed"] + k // w["epm"] if env._fixed_map is None else None
+    return {label: run_episode(env, agent, w["seed"] + k, ms, record_path=w["record"])
+            for label, agent in w["agents"].items()}
+
+
+def _run_tasks_in_workers(env, agents, episodes, seed, episodes_per_map, progress, record_paths, workers, recs):
+    import multiprocessing as mp
+
+    missing = [label for label, a in agents.items() if getattr(a, "recipe", None) is None]
+    if missing:
+        raise ValueError(f"agents {missing} were not made by make_agent; they cannot be copied into workers")
+    recipes = {label: a.recipe for label, a in agents.items()}
+    ctx = mp.get_context("forkserver")
+    with ctx.Pool(workers, initializer=_worker_init,
+                  initargs=(env.cfg, env._fixed_map, recipes, seed, episodes_per_map, record_paths)) as pool:
+        for k, got in enumerate(pool.imap(_worker_task, range(episodes), chunksize=1)):
+            first = None
+            for label in agents:
+                recs[label].append(got[label])
+                first = first or got[label]
+            if progress:
+                progress(k + 1, episodes, first)
     return recs
 
 
@@ -353,6 +415,7 @@ def evaluate(
     stratify: bool = False,
     actions: Optional[str] = None,
     against: Optional[str] = None,
+    workers: int = 1,
 ) -> dict[str, Any]:
     """Table 3's figures (and more) for one agent on one stage, as ``eval --json`` prints them.
 
@@ -370,6 +433,8 @@ def evaluate(
         against: a second agent spec run on the same tasks (with the same ``actions``):
             its report in ``against``, and ``paired["A vs B"]`` (McNemar's exact p) for
             every pair of runs.
+        workers: processes that share the tasks (:func:`run_tasks`); the figures do not
+            depend on it.
     """
     import torch
 
@@ -391,7 +456,7 @@ def evaluate(
         labelled = {("main", v): a for v, a in main.items()}
         labelled.update({("against", v): a for v, a in other.items()})
         t0 = time.perf_counter()
-        got = run_tasks(env, labelled, episodes, seed, episodes_per_map, progress, record_paths)
+        got = run_tasks(env, labelled, episodes, seed, episodes_per_map, progress, record_paths, workers=workers)
         wall = time.perf_counter() - t0
     finally:
         if own:
@@ -442,6 +507,7 @@ def compare(
     stratify: bool = False,
     actions: Optional[str] = None,
     greedy: bool | None = None,
+    workers: int = 1,
 ) -> dict[str, Any]:
     """Table 5: every agent on every stage with the same tasks; means over all episodes.
 
@@ -469,7 +535,7 @@ def compare(
                     runs[_label(name, v)] = agent
             if progress:
                 progress(f"compare: {', '.join(runs)} on {stage}…")
-            got = run_tasks(env, runs, episodes, seed, episodes_per_map, record_paths=True)
+            got = run_tasks(env, runs, episodes, seed, episodes_per_map, record_paths=True, workers=workers)
         finally:
             env.close()
         per_stage[stage] = {}

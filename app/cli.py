@@ -417,6 +417,7 @@ def eval_cmd(
     actions: Optional[str] = typer.Option(None, help="Stochastic policies (PPO): greedy, sampled, or both (one report, same tasks, with a paired test). Default: PPO samples, DQN is greedy."),
     greedy: Optional[bool] = typer.Option(None, "--greedy/--sample", help="Same as --actions greedy / --actions sampled."),
     against: Optional[str] = typer.Option(None, help="A second agent run on the same tasks, for a paired comparison (McNemar's exact p)."),
+    workers: int = typer.Option(1, min=1, help="Processes that share the tasks (the figures do not depend on it); up to your cores."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
 ) -> None:
     """Table 3's figures for one agent: success, path length, slip (measured and model), attitude."""
@@ -433,7 +434,8 @@ def eval_cmd(
             _log(f"eval: {k}/{n} episodes")
 
     res = evaluate(agent, stage, episodes=episodes, seed=seed, mode=mode, small=small, progress=prog,
-                   episodes_per_map=episodes_per_map, stratify=stratify, actions=acts, against=against)
+                   episodes_per_map=episodes_per_map, stratify=stratify, actions=acts, against=against,
+                   workers=workers)
     _emit(res, as_json, format_eval(res))
 
 
@@ -474,6 +476,7 @@ def compare(
     greedy: Optional[bool] = typer.Option(None, "--greedy/--sample", help="Same as --actions greedy / --actions sampled."),
     plot: Optional[Path] = typer.Option(None, help="Write Figure 7/9-style PNGs into this folder."),
     run: Optional[Path] = typer.Option(None, help="A training run folder whose episodes.csv to plot (Figure 7)."),
+    workers: int = typer.Option(1, min=1, help="Processes that share the tasks (the figures do not depend on it); up to your cores."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
 ) -> None:
     """Table 5: agents side by side on the test scenes, the paper's numbers beside ours."""
@@ -492,7 +495,7 @@ def compare(
         _check_agent_spec(spec, f"--agents {name}")
     res = run_compare(specs, sts, episodes=episodes, seed=seed, mode=mode, small=small, progress=_log,
                       record_paths=plot is not None, episodes_per_map=episodes_per_map, stratify=stratify,
-                      actions=acts)
+                      actions=acts, workers=workers)
     detail = res.pop("_detail", None)
     if plot is not None:
         from agents.plots import plot_compare

@@ -169,3 +169,15 @@ def test_cli_compare_pairs_every_two_agents():
                 "--mode", "kinematic", "--stratify")
     assert human.returncode == 0, human.stderr
     assert "McNemar" in human.stdout and "hazard-crossing" in human.stdout
+
+
+@pytest.mark.parametrize("mode", ["kinematic", "physics"])
+def test_tasks_shared_by_workers_give_the_same_records(mode):
+    kw = dict(stage="scene2", episodes=4, seed=7, mode=mode, small=True, episodes_per_map=2, actions="both",
+              against="straight", stratify=True)
+    one = evaluate("ppo_scene2", **kw)
+    two = evaluate("ppo_scene2", workers=2, **kw)
+    for key in ("success_rate", "slip_rate_measured", "path_length_m", "max_pitch_deg", "strata", "failures"):
+        assert one[key] == two[key], key
+        assert one["greedy"][key] == two["greedy"][key] and one["against"][key] == two["against"][key], key
+    assert one["paired"] == two["paired"]
