@@ -150,6 +150,10 @@ class RoverConfig:
     # Ramp on the forward-speed command; below the traction limit μ·g = 1.3 m/s²
     # (μ = 0.8, lunar g) so a start does not spin the wheels or lift the nose.
     max_accel_mps2: float = 1.0  # [m/s²] forward acceleration limit of the speed controller
+    # Kinematic mode only: ramp the forward speed at max_accel_mps2 as the physics
+    # mode's speed controller does (so a policy trained kinematically meets the same
+    # sluggish starts and stops in physics). False is Eq. 2 as written: v at once.
+    kinematic_ramp: bool = False  # [-] kinematic forward speed ramps at max_accel_mps2
     v_max: float = 1.0  # [m/s] Table 1 top linear speed
     omega_max: float = 1.0  # [rad/s] Table 1 top angular speed
 

@@ -258,6 +258,10 @@ class KinematicRover:
     at the fitted plane under their axles, and turning at the skid-steer speeds of
     :func:`skid_steer_wheel_speeds`.
 
+    With ``rover_cfg.kinematic_ramp`` the forward speed ramps towards each command at
+    ``max_accel_mps2`` within the step, as the physics mode's controller does, and the
+    arc is driven at the step's mean speed.
+
     Args:
         hm: height map to drive on.
         rover_cfg: rover geometry.
@@ -273,6 +277,7 @@ class KinematicRover:
         self.cfg = rover_cfg if rover_cfg is not None else RoverConfig()
         self.control_dt = float(control_dt)
         self._x = self._y = self._yaw = 0.0
+        self._v = 0.0  # [m/s] forward speed now (kinematic_ramp)
         self._state: RoverState | None = None
         self._contacts = np.ones(4, dtype=bool)
 
@@ -289,6 +294,7 @@ class KinematicRover:
     def reset(self, x: float, y: float, yaw: float) -> RoverState:
         """Place the rover at (x, y) heading ``yaw`` [rad], at rest on the terrain."""
         self._x, self._y, self._yaw = float(x), float(y), _wrap(float(yaw))
+        self._v = 0.0
         self._state = self._make_state(0.0, 0.0)
         return self._state
 
@@ -297,6 +303,13 @@ class KinematicRover:
         if self._state is None:
             raise RuntimeError("call reset(x, y, yaw) before step(v, omega)")
         v, omega, dt = float(v), float(omega), self.control_dt
+        if self.cfg.kinematic_ramp:
+            v0, a = self._v, float(self.cfg.max_accel_mps2)
+            t_r = min(dt, abs(v - v0) / a) if a > 0 else 0.0
+            dv = math.copysign(a * t_r, v - v0)
+            dist = (v0 + 0.5 * dv) * t_r + (v0 + dv) * (dt - t_r)  # ramp, then hold
+            self._v = v if t_r < dt else v0 + dv  # reached the command, or still ramping
+            v = dist / dt  # the arc at the step's mean speed
         yaw0 = self._yaw
         dpsi = omega * dt
         if abs(dpsi) > 1e-9:
@@ -310,7 +323,7 @@ class KinematicRover:
             self._x += v * dt * math.cos(mid)
             self._y += v * dt * math.sin(mid)
         self._yaw = _wrap(yaw0 + dpsi)
-        self._state = self._make_state(v, omega)
+        self._state = self._make_state(self._v if self.cfg.kinematic_ramp else v, omega)
         return self._state
 
     def _make_state(self, v: float, omega: float) -> RoverState:

@@ -440,3 +440,30 @@ def test_physics_terrain_swaps_keep_memory_flat(client):
         r.replace_terrain(plane(float(k)))
         r.reset(0.0, 0.0, 0.0)
     assert rss_mb() - before < 30
+
+
+def test_kinematic_ramp_starts_and_stops_like_the_speed_controller():
+    import dataclasses
+
+    from lunar_env.config import RoverConfig
+    from lunar_env.rover import KinematicRover
+    from lunar_env.terrain import flat
+
+    hm = flat(40.0, 0.25)
+    eq2 = KinematicRover(hm, RoverConfig(), control_dt=0.2)
+    ramp = KinematicRover(hm, dataclasses.replace(RoverConfig(), kinematic_ramp=True), control_dt=0.2)
+    for r in (eq2, ramp):
+        r.reset(0.0, 0.0, 0.0)
+    xs = []
+    for _ in range(10):  # 2 s at a 1 m/s command from rest, accel 1 m/s²
+        xs.append((eq2.step(1.0, 0.0).position[0], ramp.step(1.0, 0.0).position[0]))
+    assert xs[-1][0] == pytest.approx(2.0, abs=1e-6)
+    # ramped: 0.5 m over the first second (½·a·t²), then 1 m/s: 1.5 m at 2 s
+    assert xs[4][1] == pytest.approx(0.5, abs=1e-6) and xs[-1][1] == pytest.approx(1.5, abs=1e-6)
+    assert ramp.state.velocity_body[0] == pytest.approx(1.0)
+    # a stop from 1 m/s also takes a second and 0.5 m
+    x0 = ramp.state.position[0]
+    for _ in range(5):
+        ramp.step(0.0, 0.0)
+    assert ramp.state.position[0] - x0 == pytest.approx(0.5, abs=1e-6)
+    assert ramp.state.velocity_body[0] == pytest.approx(0.0, abs=1e-9)
