@@ -182,8 +182,10 @@ class AttitudeStateAgent:
         self.policy.reset(env, seed)
 
     def act(self, obs, env) -> int:
+        from lunar_env.env import attitude_state
+
         st, r = env.state_rover, env.cfg.reward
-        extra = np.clip(np.array([st.pitch_deg / r.theta_max, st.roll_deg / r.phi_max], np.float32), -2.0, 2.0)
+        extra = attitude_state(st.pitch_deg, st.roll_deg, r.theta_max, r.phi_max)
         return self.policy.act({**obs, "state": np.concatenate([obs["state"], extra])}, env)
 
 

@@ -193,6 +193,7 @@ class CurriculumCallback(BaseCallback):
         self.last_ckpt = state.timesteps
         self.last_snapshot = state.timesteps
         self.recent: list[dict[str, Any]] = []
+        self._norm = None  # the VecNormalize wrapper, if any (set at training start)
         csv_path = out / "episodes.csv"
         new = not csv_path.exists()
         self._csv_file = open(csv_path, "a", newline="")
@@ -203,14 +204,14 @@ class CurriculumCallback(BaseCallback):
     # -- SB3 hooks
     def _on_training_start(self) -> None:
         self.stats = [EpisodeStats() for _ in range(self.training_env.num_envs)]
+        self._norm = _vec_normalize(self.training_env)  # looked up once, not every step
         self.steps_at_start = self.model.num_timesteps
         self.t_start = time.perf_counter()
 
     def _on_step(self) -> bool:
         infos, dones, rewards = self.locals["infos"], self.locals["dones"], self.locals["rewards"]
-        norm = _vec_normalize(self.training_env)
-        if norm is not None:  # log the env's rewards, not the learner's scaled ones
-            rewards = norm.get_original_reward()
+        if self._norm is not None:  # log the env's rewards, not the learner's scaled ones
+            rewards = self._norm.get_original_reward()
         self.state.timesteps = int(self.model.num_timesteps)
         stage = self.spec.stages[self.state.stage_index]
         for i, (info, done) in enumerate(zip(infos, dones)):

@@ -27,6 +27,11 @@ ACTIONS: tuple[tuple[float, float], ...] = tuple(
 #: the next map seed, up to this many times (``env.map_seed`` is the one used).
 MAP_REDRAWS = 10
 
+def attitude_state(pitch_deg: float, roll_deg: float, theta_max: float, phi_max: float) -> np.ndarray:
+    """The ``state_attitude`` components: pitch / θ_max and roll / φ_max, clipped to [-2, 2]."""
+    return np.clip(np.array([pitch_deg / theta_max, roll_deg / phi_max], np.float32), -2.0, 2.0)
+
+
 #: Seconds of margin: the rover is "out of map" when its centre is this close to the edge.
 EDGE_MARGIN_M = 0.5
 
@@ -522,8 +527,7 @@ class LunarRoverEnv(gym.Env):
         )
         if self.cfg.state_attitude:
             r = self.cfg.reward
-            self._state_vec[4] = st.pitch_deg / r.theta_max
-            self._state_vec[5] = st.roll_deg / r.phi_max
+            self._state_vec[4:6] = attitude_state(st.pitch_deg, st.roll_deg, r.theta_max, r.phi_max)
 
     def _obs(self) -> dict[str, np.ndarray]:
         return {
