@@ -1,0 +1,77 @@
+"""The shipped lessons are valid data, and a broken lesson file gets a clear error."""
+
+from pathlib import Path
+
+import pytest
+
+from agents.evaluate import BUILTIN_AGENTS
+from app.lessons import LessonError, load_lessons, parse_lesson
+from app.session import SETTINGS
+from curricula import stage_names
+
+SHIPPED = Path(__file__).resolve().parents[1] / "assets" / "agents"
+
+
+def _known():
+    agents = set(BUILTIN_AGENTS) | {p.name for p in SHIPPED.iterdir() if (p / "agent.json").exists()}
+    return dict(stages=stage_names(), agents=agents, settings=SETTINGS)
+
+
+def test_shipped_lessons_load_in_order_and_name_real_stages_agents_settings():
+    lessons = load_lessons(**_known())
+    assert len(lessons) >= 6
+    assert [l.number for l in lessons] == list(range(1, len(lessons) + 1))
+    assert lessons[0].heading.startswith("Lesson 1: ")
+    text = " ".join(l.title + " " + l.body for l in lessons)
+    # The topics the issue asks for, each by what it must show.
+    for needle in ("Table 1", "5 Hz", "Eq. (3)", "Eq. (4)", "Eq. (5)", "slip = A", "θ_max",
+                   "hazards", "curriculum", "DQN", "A\\*", "α_s = 0"):
+        assert needle in text, needle
+    assert {l.camera for l in lessons} <= {"chase", "top"}
+
+
+GOOD = """---
+number: 1
+title: t
+stage: scene1
+agent: straight
+camera: top
+settings: {alpha_s: 0.0}
+try: do
+expect: see
+---
+Body.
+"""
+
+
+def test_a_lesson_file_parses_with_its_settings():
+    l = parse_lesson(GOOD, "x.md", stages=["scene1"], agents=["straight"], settings=["alpha_s"])
+    assert (l.stage, l.agent, l.camera, dict(l.settings), l.body) == ("scene1", "straight", "top",
+                                                                         {"alpha_s": 0.0}, "Body.")
+
+
+@pytest.mark.parametrize("change, message", [
+    (("stage: scene1", "stage: scene9"), "unknown stage 'scene9'"),
+    (("agent: straight", "agent: nope"), "unknown agent 'nope'"),
+    (("camera: top", "camera: side"), "camera must be one of"),
+    (("settings: {alpha_s: 0.0}", "settings: {alpha: 0.0}"), "unknown setting(s) alpha"),
+    (("number: 1", "number: zero"), "number must be a whole number"),
+    (("try: do\n", ""), "missing try"),
+    (("Body.", ""), "no text after its front matter"),
+    (("title: t", "title: t\ncolour: red"), "unknown field(s) colour"),
+    (("---\nnumber", "number"), "starts with a '---' line"),
+])
+def test_a_broken_lesson_names_the_file_and_the_field(change, message):
+    with pytest.raises(LessonError) as e:
+        parse_lesson(GOOD.replace(*change, 1), "x.md", stages=["scene1"], agents=["straight"],
+                     settings=["alpha_s"])
+    assert str(e.value).startswith("x.md: ") and message in str(e.value)
+
+
+def test_lesson_numbers_must_run_without_gaps(tmp_path):
+    (tmp_path / "a.md").write_text(GOOD)
+    (tmp_path / "b.md").write_text(GOOD.replace("number: 1", "number: 3"))
+    with pytest.raises(LessonError, match=r"must run 1..2 once each, found \[1, 3\]"):
+        load_lessons(tmp_path)
+    (tmp_path / "b.md").write_text(GOOD.replace("number: 1", "number: 2"))
+    assert [l.number for l in load_lessons(tmp_path)] == [1, 2]
