@@ -120,17 +120,42 @@ def read_dem(
     Raises:
         DemError: the file is missing, unreadable, truncated, inconsistent with its
             label, of an unknown sample type, all no-data, not 2-D, smaller than 2×2,
-            over the memory budget, or has no-data with ``fill=None``.
+            over the memory budget, or has no-data with ``fill=None``; its cell size is
+            outside 1 mm – 100 km; a PDS3 label's ``^IMAGE`` names a file outside the
+            label's folder.
     """
     p = Path(path).expanduser()
     if fill not in _FILLS:
         raise DemError(f"{p}: unknown fill {fill!r}; use 'nearest', 'interpolate' or None")
     if cell_m is not None and not (isinstance(cell_m, (int, float)) and math.isfinite(cell_m) and cell_m > 0):
         raise DemError(f"{p}: cell_m must be a positive number of metres, got {cell_m!r}")
+    if cell_m is not None:
+        _check_cell(p, float(cell_m), "the cell size given")
     if band is not None and (not isinstance(band, (int, np.integer)) or band < 0):
         raise DemError(f"{p}: band must be a non-negative integer, got {band!r}")
     head = _read_head(p, _SNIFF_BYTES)
     opts = _Options(fill=fill, budget_mb=float(memory_budget_mb), cell_m=cell_m, band=band)
+    hm = _read_any(p, head, opts)
+    _check_cell(p, hm.cell, "its cell size")
+    return hm
+
+
+# Cell sizes read [m]: finer than 1 mm is no terrain model, and coarser than 100 km is
+# fewer than ~110 cells around the Moon (global LOLA/WAC products at 1-4 px/deg are
+# 8-30 km, and stay readable). Outside it the georeferencing is wrong.
+CELL_RANGE_M = (1e-3, 1e5)
+
+
+def _check_cell(path: Path, cell: float, what: str) -> None:
+    lo, hi = CELL_RANGE_M
+    if not (math.isfinite(cell) and lo <= cell <= hi):
+        raise DemError(
+            f"{path}: {what} is {cell:g} m, outside the range this lab reads (1 mm to 100 km per cell); the file's "
+            "georeferencing (pixel scale, MAP_SCALE or sidecar cell_m) is wrong, or pass cell_m=<metres> in that range"
+        )
+
+
+def _read_any(p: Path, head: bytes, opts: "_Options") -> HeightMap:
     kind = _sniff(p, head)
     if kind == "tiff":
         return _finish(p, _read_geotiff(p, opts), opts)
@@ -1237,7 +1262,22 @@ def _pds3_pointer(label_path: Path, label: _Block, data_hint: Path | None) -> tu
 
 
 def _resolve_data_file(label_path: Path, fname: str) -> Path:
-    exact = label_path.parent / fname
+    """The data file a label names: beside it or below its folder, never elsewhere.
+
+    A label is data from the internet; ``^IMAGE = "../../../etc/passwd"`` (or an absolute
+    path, or a sub-folder that is a link out of the label's folder) must not open that file.
+    """
+    folder = label_path.parent
+    exact = folder / fname
+    try:
+        inside = not Path(fname).is_absolute() and exact.parent.resolve().is_relative_to(folder.resolve())
+    except (OSError, RuntimeError, ValueError):
+        inside = False
+    if not inside:
+        raise DemError(
+            f"{label_path}: the label's ^IMAGE names {fname!r}, which is outside the label's folder; only a data "
+            "file beside the label (or below its folder) is read: put the .IMG next to the label and name it there"
+        )
     if exact.is_file():
         return exact
     low = Path(fname).name.lower()

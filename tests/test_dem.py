@@ -624,3 +624,48 @@ def test_known_dems_list_the_public_urls():
     assert "https://pgda.gsfc.nasa.gov/data/LOLA_5mpp/Shoemaker/Shoemaker_final_adj_5mpp_surf.tif" in urls
     assert "https://imbrium.mit.edu/DATA/LOLA_GDR/CYLINDRICAL/IMG/LDEM_16.IMG" in urls
     assert any("sldem2015/tiles/float_img" in u for u in urls)
+
+
+# ====================================================================== hostile labels and cells
+def test_pds3_pointer_outside_the_label_folder_is_refused(tmp_path):
+    """A downloaded label must not make the reader open any file it names (issue 12, Security 4)."""
+    secret = tmp_path / "secret.IMG"
+    secret.write_bytes(np.arange(9, dtype="<i2").tobytes())
+    tiles = tmp_path / "a" / "b" / "tiles"
+    tiles.mkdir(parents=True)
+    for pointer in ('"../../../secret.IMG"', f'"{secret}"', '("../../../secret.IMG", 1)'):
+        (tiles / "T.LBL").write_text(_pds_label(3, 3, "LSB_INTEGER", 16, pointer=pointer))
+        with pytest.raises(DemError, match="outside the label's folder"):
+            read_dem(tiles / "T.LBL")
+    # ../../../etc/passwd through the CLI: exit 2 with the DEM error, no traceback.
+    (tiles / "T.LBL").write_text(_pds_label(3, 3, "LSB_INTEGER", 16, pointer='"../../../../../../../../etc/passwd"'))
+    from typer.testing import CliRunner
+
+    from app.cli import app
+
+    res = CliRunner().invoke(app, ["terrain", "--dem", str(tiles / "T.LBL")])
+    assert isinstance(res.exception, DemError) and "outside the label's folder" in str(res.exception)
+    # Beside the label, and below its folder, are read.
+    (tiles / "sub").mkdir()
+    (tiles / "sub" / "X.IMG").write_bytes(np.arange(9, dtype="<i2").tobytes())
+    (tiles / "T.LBL").write_text(_pds_label(3, 3, "LSB_INTEGER", 16, data="sub/X.IMG"))
+    assert read_dem(tiles / "T.LBL").shape == (3, 3)
+
+
+@pytest.mark.parametrize("cell", [1e-9, 1e9])
+def test_absurd_cell_sizes_are_refused(tmp_path, cell):
+    """Issue 12, Reliability 5: `terrain --dem` with a cell of 1e-9 m or 1e9 m exits 2."""
+    import subprocess
+    import sys
+
+    f = tmp_path / "dem.npy"
+    np.save(f, np.zeros((4, 4), np.float32))
+    (tmp_path / "dem.json").write_text(json.dumps({"cell_m": cell}))
+    with pytest.raises(DemError, match="1 mm to 100 km"):
+        read_dem(f)
+    with pytest.raises(DemError, match="1 mm to 100 km"):
+        read_dem(SHOEMAKER if SHOEMAKER.is_file() else f, cell_m=cell)
+    r = subprocess.run([sys.executable, "-c", "from app.cli import main; main()", "terrain", "--dem", str(f)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2, r.stderr
+    assert "1 mm to 100 km" in r.stderr and "Traceback" not in r.stderr
