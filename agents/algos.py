@@ -10,10 +10,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
-import torch as th
 from stable_baselines3 import DQN, PPO
 from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.utils import update_learning_rate
@@ -200,8 +199,3 @@ def make_model(algo: str, cfg, env, seed: int, tensorboard_log: str | None = Non
 
 
 ALGO_CLASSES = {"ppo": DualLrPPO, "dqn": DQN}
-
-
-def set_torch_threads(n: int | None) -> None:
-    if n:
-        th.set_num_threads(int(n))

@@ -39,13 +39,14 @@ from numba import njit
 
 from lunar_env.config import RewardConfig
 from lunar_env.env import ACTIONS
+from lunar_env.geometry import wrap_angle
 from lunar_env.terrain import HeightMap
 
 __all__ = [
     "PAPER_ASTAR",
     "SAFE_ASTAR",
     "AStarAgent",
-    "Path",
+    "PlannedPath",
     "PlanningError",
     "PlanningGrid",
     "TraversabilityConfig",
@@ -606,7 +607,7 @@ def astar(
 
 
 @dataclass(frozen=True)
-class Path:
+class PlannedPath:
     """A planned path in world coordinates."""
 
     waypoints: np.ndarray  # (N, 2) [m] world (x, y) after shortcutting, start to goal
@@ -647,7 +648,7 @@ def plan(
     start_xy: Sequence[float],
     goal_xy: Sequence[float],
     cfg: TraversabilityConfig = TraversabilityConfig(),
-) -> Path:
+) -> PlannedPath:
     """Plan a collision-free path over ``hm`` from ``start_xy`` to ``goal_xy`` [m].
 
     A start or goal on a blocked cell moves to the nearest free cell within
@@ -656,7 +657,7 @@ def plan(
     costlier), so the follower gets a few smooth waypoints instead of a staircase.
 
     Returns:
-        A :class:`Path`; its first waypoint is ``start_xy`` itself, its last ``goal_xy``
+        A :class:`PlannedPath`; its first waypoint is ``start_xy`` itself, its last ``goal_xy``
         unless the goal was snapped (then the snapped cell's centre).
 
     Raises:
@@ -694,7 +695,7 @@ def plan(
         xy[-1] = (gx, gy)
     if len(xy) == 1:  # start and goal in one cell: still a segment to drive along
         xy = np.array([[sx, sy], xy[-1]])
-    return Path(
+    return PlannedPath(
         waypoints=xy,
         length_m=_polyline_length(xy),
         grid_path=cells,
@@ -705,10 +706,6 @@ def plan(
 
 
 # --------------------------------------------------------------------- follower
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
-
-
 class AStarAgent:
     """A* planning plus a pure-pursuit follower that speaks the env's Table-1 actions.
 
@@ -742,7 +739,7 @@ class AStarAgent:
 
     Attributes:
         name: "astar".
-        path: the current :class:`Path` (None before ``reset`` or when planning failed).
+        path: the current :class:`PlannedPath` (None before ``reset`` or when planning failed).
         path_xy: its (N, 2) waypoints, for drawing.
         replans: how many times this episode the path was replanned.
         plan_error: why planning failed this episode, or None.
@@ -770,7 +767,7 @@ class AStarAgent:
         self.replan_m = float(replan_m)
         self.fallback = bool(fallback)
         self.plan_error: Optional[str] = None
-        self.path: Optional[Path] = None
+        self.path: Optional[PlannedPath] = None
         self.path_xy: np.ndarray = np.zeros((0, 2))
         self.replans = 0
         self._env: Any = None
@@ -786,11 +783,11 @@ class AStarAgent:
         self._hard = {(v < 1.0, w > 0): k for k, (v, w) in enumerate(ACTIONS) if abs(w) == 1.0}
 
     # ------------------------------------------------------------------ planning
-    def reset(self, env: Any) -> Optional[Path]:
+    def reset(self, env: Any) -> Optional[PlannedPath]:
         """Plan on ``env.hm`` from the rover's position to ``env.goal`` (call after env.reset).
 
         Returns:
-            The planned :class:`Path`, or None when planning failed and ``fallback`` is
+            The planned :class:`PlannedPath`, or None when planning failed and ``fallback`` is
             on: then :attr:`plan_error` says why and the rover heads straight for the
             goal, so the episode ends (and is scored) like any other failure.
 
@@ -814,12 +811,12 @@ class AStarAgent:
             self._set_path(np.array([start, np.asarray(env.goal, dtype=np.float64)]), None)
             return None
 
-    def _plan_from(self, xy: np.ndarray, env: Any) -> Path:
+    def _plan_from(self, xy: np.ndarray, env: Any) -> PlannedPath:
         path = plan(env.hm, xy, env.goal, self.cfg)
         self._set_path(path.waypoints, path)
         return path
 
-    def _set_path(self, waypoints: np.ndarray, path: Optional[Path]) -> None:
+    def _set_path(self, waypoints: np.ndarray, path: Optional[PlannedPath]) -> None:
         assert self._grid is not None
         self.path = path
         self.path_xy = waypoints
@@ -895,7 +892,7 @@ class AStarAgent:
         target = _point_along(poly, self.lookahead_m)
         dx, dy = target - p
         dist = max(math.hypot(dx, dy), 1e-6)
-        e = _wrap(math.atan2(dy, dx) - st.yaw)
+        e = wrap_angle(math.atan2(dy, dx) - st.yaw)
         grid = self._grid
         i, j = grid.index_of_xy(p[0], p[1])
         if abs(e) > self.hard_turn_rad:

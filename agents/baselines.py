@@ -27,6 +27,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from lunar_env.env import ACTIONS
+from lunar_env.geometry import wrap_angle
 from lunar_env.terrain import HeightMap
 
 from .stratify import slope_map
@@ -40,10 +41,6 @@ __all__ = [
     "local_decision",
     "steer_action",
 ]
-
-
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
 def _action(v: float, w: float) -> int:
@@ -204,7 +201,7 @@ def local_decision(env: Any, cfg: LocalPlannerConfig = LocalPlannerConfig()) -> 
         raise RuntimeError("local planner: call env.reset() first")
     x, y, yaw = float(st.position[0]), float(st.position[1]), float(st.yaw)
     gx, gy = float(env.goal[0]), float(env.goal[1])
-    goal_err = _wrap(math.atan2(gy - y, gx - x) - yaw)
+    goal_err = wrap_angle(math.atan2(gy - y, gx - x) - yaw)
     dist = math.hypot(gx - x, gy - y)
 
     offs, pts, s = _candidates(cfg, hm.cell)
@@ -218,7 +215,7 @@ def local_decision(env: Any, cfg: LocalPlannerConfig = LocalPlannerConfig()) -> 
     slope[:, s > dist + cfg.half_width_m] = 0.0
     worst = slope.max(axis=1)
     ok = worst <= cfg.max_slope_deg
-    bearing = np.abs((goal_err - offs + np.pi) % (2 * np.pi) - np.pi)
+    bearing = np.abs(wrap_angle(goal_err - offs))
     score = bearing + cfg.turn_weight * np.abs(offs)
     if ok.any():
         k = int(np.argmin(np.where(ok, score, np.inf)))

@@ -20,7 +20,9 @@ from typing import Any, Optional
 
 import numpy as np
 
-from .astar import AStarAgent, TraversabilityConfig, _point_along, _wrap
+from lunar_env.geometry import wrap_angle
+
+from .astar import AStarAgent, TraversabilityConfig, _point_along
 
 
 def project_onto_path(path_xy: np.ndarray, p: np.ndarray, first: int = 0, window: int = 8) -> tuple[int, np.ndarray]:
@@ -95,7 +97,7 @@ class WaypointPolicyAgent:
         st = env.state_rover
         p = np.asarray(st.position[:2], dtype=np.float64)
         target = self.subgoal(p)
-        e = _wrap(math.atan2(target[1] - p[1], target[0] - p[0]) - st.yaw)
+        e = wrap_angle(math.atan2(target[1] - p[1], target[0] - p[0]) - st.yaw)
         obs = dict(obs)
         state = np.array(obs["state"], dtype=np.float32, copy=True)
         state[0] = e / math.pi  # the env's own encoding of the heading error

@@ -204,10 +204,6 @@ class Panels:
             self.plots[key] = self.server.gui.add_uplot(data, series, title=title, scales=scales,
                                                         height=_PLOT_HEIGHT, order=order)
 
-    @property
-    def train_plot(self):
-        return self.plots.get("train")
-
     # ------------------------------------------------------------------ metrics
     def update_metrics(self, history: list[dict[str, Any]], last: int = 200) -> None:
         h = history[-last:]

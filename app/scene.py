@@ -13,13 +13,12 @@ Callers group an update in ``server.atomic()`` so a browser applies it in one fr
 
 from __future__ import annotations
 
-import io
-import math
 import xml.etree.ElementTree as ET
 from typing import Any, Optional
 
 import numpy as np
 
+from lunar_env.geometry import quat_wxyz
 from lunar_env.terrain import HeightMap, colormap
 
 #: Slope colouring of the terrain: the colormap spans 0..SLOPE_MAX_DEG (legend in degrees).
@@ -74,26 +73,6 @@ def rover_mesh(urdf_path: str):
             mesh.visual.face_colors = np.tile(np.array(rgba, np.uint8), (len(mesh.faces), 1))
             parts.append(mesh)
     return trimesh.util.concatenate(parts)
-
-
-def wxyz_from_matrix(r: np.ndarray) -> np.ndarray:
-    """Unit quaternion (w, x, y, z) of a rotation matrix (Shepperd's method)."""
-    m = np.asarray(r, np.float64)
-    t = np.trace(m)
-    if t > 0:
-        s = math.sqrt(t + 1.0) * 2
-        q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2]) * 2
-        q = [(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
-    elif m[1, 1] > m[2, 2]:
-        s = math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2]) * 2
-        q = [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s]
-    else:
-        s = math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1]) * 2
-        q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
-    q = np.array(q)
-    return q / np.linalg.norm(q)
 
 
 def polyline_segments(pts: np.ndarray) -> np.ndarray:
@@ -210,7 +189,7 @@ class SceneView:
     def update(self, snap: dict[str, Any], *, d_goal: float, episode: int, trail: bool) -> None:
         """Pose the rover, rays and goal from a snapshot; ``trail`` also extends the trail."""
         self.rover.position = snap["position"]
-        self.rover.wxyz = wxyz_from_matrix(snap["rotation"])
+        self.rover.wxyz = quat_wxyz(snap["rotation"])
         o = np.asarray(snap["lidar_origin"], np.float32)
         ends = np.asarray(snap["lidar_endpoints"], np.float32)
         pts = np.empty((len(ends), 2, 3), np.float32)

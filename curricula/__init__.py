@@ -93,10 +93,3 @@ def load_stage(
     if name not in valid:
         raise ConfigError(f"unknown stage '{name}'; valid stages are: {', '.join(valid)}")
     return resolve(_parse(_stage_text(name), f"curricula/{name}.yaml"), name, small=small, overrides=overrides)
-
-
-def stage_overrides(name: str) -> dict[str, Any]:
-    """The raw override mapping of a shipped stage (for display)."""
-    if name not in stage_names():
-        raise ConfigError(f"unknown stage '{name}'; valid stages are: {', '.join(stage_names())}")
-    return _parse(_stage_text(name), f"curricula/{name}.yaml")

@@ -13,6 +13,7 @@ from gymnasium import spaces
 
 from . import reward as rw
 from .config import ConfigError, EnvConfig, merge_overrides, validate
+from .geometry import wrap_angle
 from .rover import RoverState, rover_from_mode
 from .scene import build_heightmap, check_fits
 from .sensors import DepthCamera, Lidar
@@ -32,7 +33,7 @@ def attitude_state(pitch_deg: float, roll_deg: float, theta_max: float, phi_max:
     return np.clip(np.array([pitch_deg / theta_max, roll_deg / phi_max], np.float32), -2.0, 2.0)
 
 
-#: Seconds of margin: the rover is "out of map" when its centre is this close to the edge.
+#: Metres of margin: the rover is "out of map" when its centre is this close to the edge.
 EDGE_MARGIN_M = 0.5
 
 
@@ -340,8 +341,7 @@ class LunarRoverEnv(gym.Env):
                 if self._spawn_ok(gx, gy):
                     if self._connected(sx, sy, gx, gy):
                         self.task_connected = True
-                        yaw = b + rng.uniform(-jitter, jitter)
-                        yaw = (yaw + math.pi) % (2 * math.pi) - math.pi
+                        yaw = wrap_angle(b + rng.uniform(-jitter, jitter))
                         return np.array([sx, sy, yaw]), np.array([gx, gy])
                     if fallback is None:
                         fallback = (sx, sy, b, gx, gy)
@@ -350,7 +350,7 @@ class LunarRoverEnv(gym.Env):
             # the first that is on gentle ground and say so, rather than fail the episode.
             sx, sy, b, gx, gy = fallback
             self.task_connected = False
-            yaw = (b + rng.uniform(-jitter, jitter) + math.pi) % (2 * math.pi) - math.pi
+            yaw = wrap_angle(b + rng.uniform(-jitter, jitter))
             return np.array([sx, sy, yaw]), np.array([gx, gy])
         raise TerrainError(
             f"could not place a start within {cfg.start_radius_m:g} m of the centre and a goal "
@@ -385,7 +385,7 @@ class LunarRoverEnv(gym.Env):
                 if not self._spawn_ok(sx, sy):
                     continue
                 bearing = math.atan2(gy - sy, gx - sx)
-                yaw = (bearing + rng.uniform(-jitter, jitter) + math.pi) % (2 * math.pi) - math.pi
+                yaw = wrap_angle(bearing + rng.uniform(-jitter, jitter))
                 if self._connected(sx, sy, gx, gy):
                     self.task_connected = True
                     return np.array([sx, sy, yaw]), np.array([gx, gy])
@@ -515,8 +515,7 @@ class LunarRoverEnv(gym.Env):
             self._depth_stack[1:] = self._depth_stack[:-1].copy()
             self._depth_stack[0] = img
         dx, dy = self.goal - st.position[:2]
-        heading_err = math.atan2(dy, dx) - st.yaw
-        heading_err = (heading_err + math.pi) % (2 * math.pi) - math.pi
+        heading_err = wrap_angle(math.atan2(dy, dx) - st.yaw)
         d = math.hypot(dx, dy)
         rc = self.cfg.rover
         self._state_vec[:4] = (

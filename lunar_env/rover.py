@@ -37,6 +37,7 @@ import numpy as np
 
 from . import world
 from .config import EnvConfig, RoverConfig
+from .geometry import quat_xyzw, wrap_angle
 from .terrain import HeightMap
 from .world import p, quiet_stdout
 
@@ -293,7 +294,7 @@ class KinematicRover:
 
     def reset(self, x: float, y: float, yaw: float) -> RoverState:
         """Place the rover at (x, y) heading ``yaw`` [rad], at rest on the terrain."""
-        self._x, self._y, self._yaw = float(x), float(y), _wrap(float(yaw))
+        self._x, self._y, self._yaw = float(x), float(y), wrap_angle(float(yaw))
         self._v = 0.0
         self._state = self._make_state(0.0, 0.0)
         return self._state
@@ -322,7 +323,7 @@ class KinematicRover:
             mid = yaw0 + 0.5 * dpsi
             self._x += v * dt * math.cos(mid)
             self._y += v * dt * math.sin(mid)
-        self._yaw = _wrap(yaw0 + dpsi)
+        self._yaw = wrap_angle(yaw0 + dpsi)
         self._state = self._make_state(self._v if self.cfg.kinematic_ramp else v, omega)
         return self._state
 
@@ -509,7 +510,7 @@ class PhysicsRover:
             self.patch.center_on(float(x), float(y))
         pos, rot, _ = terrain_pose(self.hm, float(x), float(y), float(yaw), self.cfg)
         com = pos + rot @ self._com_offset + DROP_CLEARANCE_M * rot[:, 2]
-        p.resetBasePositionAndOrientation(body, com.tolist(), _quat_from_rotation(rot), physicsClientId=cid)
+        p.resetBasePositionAndOrientation(body, com.tolist(), quat_xyzw(rot), physicsClientId=cid)
         p.resetBaseVelocity(body, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], physicsClientId=cid)
         for j in self.wheel_joints:
             p.resetJointState(body, j, 0.0, 0.0, physicsClientId=cid)
@@ -646,27 +647,3 @@ def rover_from_mode(
     if mode == "kinematic":
         return KinematicRover(hm, rover_cfg, control_dt)
     raise ValueError(f"unknown rover mode {mode!r}; use 'physics' or 'kinematic'")
-
-
-def _wrap(a: float) -> float:
-    """Angle wrapped to [-π, π)."""
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
-
-
-def _quat_from_rotation(rot: np.ndarray) -> list[float]:
-    """PyBullet quaternion (x, y, z, w) of a rotation matrix (Shepperd's method)."""
-    m = rot
-    tr = m[0, 0] + m[1, 1] + m[2, 2]
-    if tr > 0:
-        s = 2.0 * math.sqrt(tr + 1.0)
-        w, x, y, z = 0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
-        w, x, y, z = (m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s
-    elif m[1, 1] > m[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
-        w, x, y, z = (m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s
-    else:
-        s = 2.0 * math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
-        w, x, y, z = (m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s
-    return [float(x), float(y), float(z), float(w)]

@@ -22,7 +22,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.scene import SceneView, rover_mesh, wxyz_from_matrix
+from app.scene import SceneView, rover_mesh
+from lunar_env.geometry import quat_wxyz
 from app.session import ASTAR, LabSession
 from app.trainer import TrainingManager
 from agents.store import list_agents, shipped_agents_dir
@@ -72,7 +73,7 @@ def test_quaternion_matches_rotation():
     for _ in range(50):
         q = rng.normal(size=4)
         r = SO3(q / np.linalg.norm(q)).as_matrix()
-        assert np.allclose(SO3(wxyz_from_matrix(r)).as_matrix(), r, atol=1e-9)
+        assert np.allclose(SO3(quat_wxyz(r)).as_matrix(), r, atol=1e-9)
 
 
 def test_one_km_map_is_decimated_for_display(server):
@@ -214,14 +215,16 @@ def test_teleop_drives_only_when_told(session):
 class RawClient:
     """Speaks viser's websocket protocol like a browser would (no JS: a crafted client)."""
 
-    def __init__(self, url: str) -> None:
+    def __init__(self, url: str, **connect_kwargs) -> None:
+        """``connect_kwargs`` go to ``websockets.sync.client.connect`` (``origin=``; ``sock=`` to
+        reach 127.0.0.1 under the URL's host name, as a DNS-rebinding page does)."""
         import msgspec
         from websockets.sync.client import connect
 
         from app.browser import decode_frame
 
         self._enc = msgspec.msgpack.encode
-        self.ws = connect(url, subprotocols=[f"viser-v{viser.__version__}"], max_size=None)
+        self.ws = connect(url, subprotocols=[f"viser-v{viser.__version__}"], max_size=None, **connect_kwargs)
         self.msgs: list[dict] = []
         self._lock = threading.Lock()
 
