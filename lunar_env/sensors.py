@@ -495,7 +495,46 @@ def _trace_reference(
 
 
 # --------------------------------------------------------------------------- lidar
-class Lidar:
+class _RaySensor:
+    """What the lidar and the depth camera share: a mount on the chassis, body-frame ray
+    directions (``directions_body``, set by the subclass) and range limits, traced
+    against the height map's max-height pyramid by one kernel."""
+
+    what = "sensor"
+    directions_body: np.ndarray
+
+    def __init__(self, cfg, hm: HeightMap) -> None:
+        if not (0.0 <= cfg.range_min_m < cfg.range_max_m):
+            raise ValueError(
+                f"{self.what} range must satisfy 0 <= range_min_m < range_max_m, got "
+                f"[{cfg.range_min_m}, {cfg.range_max_m}] m"
+            )
+        self.cfg = cfg
+        self.hm = hm
+        self._grid = terrain_grid(hm)
+        self.mount: np.ndarray = np.array([cfg.mount_forward_m, 0.0, cfg.mount_height_m])
+        self._pose = np.empty((5, 3))
+        self._r_min, self._r_max = float(cfg.range_min_m), float(cfg.range_max_m)  # one kernel specialisation
+
+    def origin(self, pos: np.ndarray, R: np.ndarray) -> np.ndarray:
+        """World position (3,) of the sensor's centre."""
+        return _sensor_origin(pos, R, self.mount)
+
+    def directions(self, R: np.ndarray) -> np.ndarray:
+        """World ray directions (rays, 3)."""
+        return self.directions_body @ np.asarray(R, np.float64).T
+
+    def _trace(self, pos: np.ndarray, R: np.ndarray, out_flat: np.ndarray) -> None:
+        pose = _pose_buffer(pos, R, self.mount, self._pose)
+        self._grid.trace(self.directions_body, pose, self._r_min, self._r_max, out_flat)
+
+    def _reference(self, client: int, pos: np.ndarray, R: np.ndarray) -> np.ndarray:
+        o = self.origin(pos, R)
+        t = _trace_reference(client, self.hm, o, self.directions(R), self.cfg.range_min_m, self.cfg.range_max_m)
+        return t.astype(np.float32)
+
+
+class Lidar(_RaySensor):
     """A 2D scanning lidar in the rover's body plane (SICK LMS100-like, paper §3.2).
 
     Beam ``k`` points at azimuth ``angles[k] = -fov/2 + k·fov/(beams-1)`` in the body
@@ -514,34 +553,18 @@ class Lidar:
         mount: (3,) scan centre in the body frame [m].
     """
 
+    what = "lidar"
+
     def __init__(self, cfg: LidarConfig, hm: HeightMap) -> None:
         if cfg.beams < 1:
             raise ValueError(f"lidar.beams must be at least 1, got {cfg.beams}")
-        if not (0.0 <= cfg.range_min_m < cfg.range_max_m):
-            raise ValueError(
-                f"lidar range must satisfy 0 <= range_min_m < range_max_m, got "
-                f"[{cfg.range_min_m}, {cfg.range_max_m}] m"
-            )
-        self.cfg = cfg
-        self.hm = hm
-        self._grid = terrain_grid(hm)
+        super().__init__(cfg, hm)
         half = math.radians(cfg.fov_deg) / 2.0
         self.angles: np.ndarray = np.linspace(-half, half, cfg.beams) if cfg.beams > 1 else np.zeros(1)
         # Unit directions in the body frame, computed once.
         self.directions_body: np.ndarray = np.ascontiguousarray(
             np.column_stack([np.cos(self.angles), np.sin(self.angles), np.zeros(cfg.beams)])
         )
-        self.mount: np.ndarray = np.array([cfg.mount_forward_m, 0.0, cfg.mount_height_m])
-        self._pose = np.empty((5, 3))
-        self._r_min, self._r_max = float(cfg.range_min_m), float(cfg.range_max_m)  # one kernel specialisation
-
-    def origin(self, pos: np.ndarray, R: np.ndarray) -> np.ndarray:
-        """World position (3,) of the scan centre."""
-        return _sensor_origin(pos, R, self.mount)
-
-    def directions(self, R: np.ndarray) -> np.ndarray:
-        """World unit directions (beams, 3) of the beams."""
-        return self.directions_body @ np.asarray(R, np.float64).T
 
     def scan(self, pos: np.ndarray, R: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """Ranges [m] of one scan, traced against the height map.
@@ -558,8 +581,7 @@ class Lidar:
             out = np.empty(self.cfg.beams, np.float32)
         else:
             _check_out(out, (self.cfg.beams,))
-        pose = _pose_buffer(pos, R, self.mount, self._pose)
-        self._grid.trace(self.directions_body, pose, self._r_min, self._r_max, out)
+        self._trace(pos, R, out)
         return out
 
     def endpoints(self, pos: np.ndarray, R: np.ndarray, ranges: np.ndarray) -> np.ndarray:
@@ -574,13 +596,11 @@ class Lidar:
         this map; rays return at the first body they hit, so other bodies in the
         client (the rover itself) would occlude.
         """
-        o = self.origin(pos, R)
-        t = _trace_reference(client, self.hm, o, self.directions(R), self.cfg.range_min_m, self.cfg.range_max_m)
-        return t.astype(np.float32)
+        return self._reference(client, pos, R)
 
 
 # --------------------------------------------------------------------- depth camera
-class DepthCamera:
+class DepthCamera(_RaySensor):
     """A pinhole depth camera (Kinect-v1-like, paper §3.2) on the rover's front.
 
     The optical axis is body x tilted down by ``tilt_deg`` about body y; image x runs
@@ -602,19 +622,14 @@ class DepthCamera:
         mount: (3,) optical centre in the body frame [m].
     """
 
+    what = "depth"
+
     def __init__(self, cfg: DepthConfig, hm: HeightMap) -> None:
         if cfg.width < 1 or cfg.height < 1:
             raise ValueError(f"depth image must be at least 1×1 px, got {cfg.width}×{cfg.height}")
-        if not (0.0 <= cfg.range_min_m < cfg.range_max_m):
-            raise ValueError(
-                f"depth range must satisfy 0 <= range_min_m < range_max_m, got "
-                f"[{cfg.range_min_m}, {cfg.range_max_m}] m"
-            )
         if not (0.0 < cfg.hfov_deg < 180.0 and 0.0 < cfg.vfov_deg < 180.0):
             raise ValueError(f"depth fov must be in (0, 180) deg, got {cfg.hfov_deg}×{cfg.vfov_deg}")
-        self.cfg = cfg
-        self.hm = hm
-        self._grid = terrain_grid(hm)
+        super().__init__(cfg, hm)
         tau = math.radians(cfg.tilt_deg)
         axis = np.array([math.cos(tau), 0.0, -math.sin(tau)])
         up = np.array([math.sin(tau), 0.0, math.cos(tau)])
@@ -626,18 +641,7 @@ class DepthCamera:
         # parameter *is* the z-depth: one kernel serves lidar and camera.
         self.directions_body: np.ndarray = np.ascontiguousarray(d.reshape(-1, 3))
         self.axis_body: np.ndarray = axis
-        self.mount: np.ndarray = np.array([cfg.mount_forward_m, 0.0, cfg.mount_height_m])
-        self._pose = np.empty((5, 3))
-        self._r_min, self._r_max = float(cfg.range_min_m), float(cfg.range_max_m)  # one kernel specialisation
         self._scale = 255.0 / (cfg.range_max_m - cfg.range_min_m)
-
-    def origin(self, pos: np.ndarray, R: np.ndarray) -> np.ndarray:
-        """World position (3,) of the optical centre."""
-        return _sensor_origin(pos, R, self.mount)
-
-    def directions(self, R: np.ndarray) -> np.ndarray:
-        """World pixel directions (height·width, 3), scaled to unit depth."""
-        return self.directions_body @ np.asarray(R, np.float64).T
 
     def frame(self, pos: np.ndarray, R: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """One depth image [m], traced against the height map.
@@ -654,8 +658,7 @@ class DepthCamera:
             out = np.empty((self.cfg.height, self.cfg.width), np.float32)
         else:
             _check_out(out, (self.cfg.height, self.cfg.width))
-        pose = _pose_buffer(pos, R, self.mount, self._pose)
-        self._grid.trace(self.directions_body, pose, self._r_min, self._r_max, out.reshape(-1))
+        self._trace(pos, R, out.reshape(-1))
         return out
 
     def frame_reference(self, client: int, pos: np.ndarray, R: np.ndarray) -> np.ndarray:
@@ -663,9 +666,7 @@ class DepthCamera:
 
         ``client`` must hold the terrain body of :func:`world.create_terrain_body`.
         """
-        o = self.origin(pos, R)
-        t = _trace_reference(client, self.hm, o, self.directions(R), self.cfg.range_min_m, self.cfg.range_max_m)
-        return t.astype(np.float32).reshape(self.cfg.height, self.cfg.width)
+        return self._reference(client, pos, R).reshape(self.cfg.height, self.cfg.width)
 
     def points(self, pos: np.ndarray, R: np.ndarray, depth: np.ndarray) -> np.ndarray:
         """World points (height, width, 3) of a depth image (misses at range_max), for the viewer."""
