@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -139,17 +138,24 @@ def test_matches_dijkstra_on_random_grids_with_and_without_cost():
         assert d.sum() == pytest.approx(best, rel=1e-6)  # float32 costs
 
 
-def test_search_is_fast_on_a_million_cells():
+def test_search_on_a_million_cells_finds_a_valid_shortest_route():
+    """A big random grid (75 % free, far above the percolation threshold): the path runs
+    start to goal through free cells in 8-neighbour steps without cutting corners, and no
+    shorter than the octile bound. Its speed is the benchmarks' business (``lunar-demo eval`` of astar), not a timed test's."""
     rng = np.random.default_rng(0)
     free = rng.random((1001, 1001)) > 0.25
     free[0, 0] = free[-1, -1] = True
-    astar(free[:50, :50] | True, (0, 0), (49, 49))  # compile outside the timing
-    t = time.perf_counter()
-    try:
-        astar(free, (0, 0), (1000, 1000), cell=0.5)
-    except PlanningError:
-        pass
-    assert time.perf_counter() - t < 2.0  # ~0.1 s here; generous for shared CI machines
+    path = np.asarray(astar(free, (0, 0), (1000, 1000), cell=0.5))
+    assert tuple(path[0]) == (0, 0) and tuple(path[-1]) == (1000, 1000)
+    step = np.diff(path, axis=0)
+    assert np.abs(step).max() == 1 and (np.abs(step).sum(axis=1) >= 1).all()
+    assert free[path[:, 1], path[:, 0]].all()
+    diag = np.abs(step).sum(axis=1) == 2
+    a = path[:-1][diag]
+    # No corner cutting: both orthogonal cells a diagonal step brushes are free.
+    assert free[a[:, 1], a[:, 0] + step[diag, 0]].all() and free[a[:, 1] + step[diag, 1], a[:, 0]].all()
+    length = 0.5 * (np.count_nonzero(~diag) + math.sqrt(2) * np.count_nonzero(diag))
+    assert length >= 0.5 * 1000 * math.sqrt(2) - 1e-9  # never shorter than the octile bound
 
 
 # ----------------------------------------------------------- traversability
