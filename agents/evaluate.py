@@ -155,8 +155,6 @@ def _make_agent(spec: str, env, seed: int = 0, greedy: bool | None = None):
         from .baselines import LocalPlannerAgent
 
         return LocalPlannerAgent()
-    from .store import load_policy
-
     if spec.startswith("astar+"):
         from .hierarchical import WaypointPolicyAgent
 
@@ -166,45 +164,99 @@ def _make_agent(spec: str, env, seed: int = 0, greedy: bool | None = None):
     return _load_for(resolve_agent_path(spec), env, greedy)
 
 
-class AttitudeStateAgent:
-    """A policy trained with ``state_attitude`` (6-d state) driving an env with the paper's 4-d state.
+class TrainedViewAgent:
+    """A saved policy driving an env whose observation differs from the one it was trained on.
 
-    It appends pitch / θ_max and roll / φ_max from the rover's state, exactly as the env
-    does with ``state_attitude`` on, so every agent of a comparison shares one env.
+    Every agent of a comparison shares one env (the paper's, or the stage's), so what a
+    policy trained with other sensor settings sees is rebuilt here, exactly as its own
+    env would have built it:
+
+    - ``attitude``: it was trained with ``state_attitude`` (6-d state), so pitch / θ_max
+      and roll / φ_max from the rover's state are appended to the 4-d state;
+    - ``depth``: it was trained with another depth camera (tilt, mount, field of view):
+      its own camera renders each frame from the rover's pose on the same height map,
+      into its own frame stack.
     """
 
-    def __init__(self, policy: PolicyAgent) -> None:
+    def __init__(self, policy: PolicyAgent, attitude: bool = False, depth=None) -> None:
         self.policy = policy
         self.name = policy.name
         self.greedy = policy.greedy
+        self.attitude = attitude
+        self.depth_cfg = depth
+        self._camera = None
+        self._stack: Optional[np.ndarray] = None
 
     def reset(self, env, seed: int | None = None) -> None:
         self.policy.reset(env, seed)
 
+    def _frames(self, env) -> np.ndarray:
+        from lunar_env.sensors import DepthCamera
+
+        if self._camera is None or self._camera.hm is not env.hm:
+            self._camera = DepthCamera(self.depth_cfg, env.hm)
+        st = env.state_rover
+        img = self._camera.encode(self._camera.frame(st.position, st.rotation))
+        if self._stack is None or env.step_count == 0:  # the env fills its stack at reset
+            self._stack = np.repeat(img[None], self.depth_cfg.stack, axis=0)
+        else:
+            self._stack[1:] = self._stack[:-1].copy()
+            self._stack[0] = img
+        return self._stack.copy()
+
     def act(self, obs, env) -> int:
         from lunar_env.env import attitude_state
 
-        st, r = env.state_rover, env.cfg.reward
-        extra = attitude_state(st.pitch_deg, st.roll_deg, r.theta_max, r.phi_max)
-        return self.policy.act({**obs, "state": np.concatenate([obs["state"], extra])}, env)
+        obs = dict(obs)
+        if self.attitude:
+            st, r = env.state_rover, env.cfg.reward
+            extra = attitude_state(st.pitch_deg, st.roll_deg, r.theta_max, r.phi_max)
+            obs["state"] = np.concatenate([obs["state"], extra])
+        if self.depth_cfg is not None:
+            obs["depth"] = self._frames(env)
+        return self.policy.act(obs, env)
+
+
+def _trained_depth(folder: Path, env):
+    """The depth camera a saved agent was trained with, when it differs from ``env``'s (else None)."""
+    import yaml
+
+    from lunar_env.config import merge_overrides
+
+    path = folder / "config.yaml"
+    if not path.exists():
+        return None
+    spec = (yaml.safe_load(path.read_text(encoding="utf-8")) or {}).get("spec", {}) or {}
+    depth = (spec.get("overrides") or {}).get("depth")
+    if not depth:
+        return None
+    mine = merge_overrides(env.cfg.depth, depth, "depth")
+    return None if mine == env.cfg.depth else mine
 
 
 def _load_for(folder: Path, env, greedy: bool | None):
-    """A saved policy for ``env``; one trained with pitch and roll in its state is adapted to a 4-d one."""
-    from .store import load_policy, read_agent_info
+    """A saved policy for ``env``, adapted (:class:`TrainedViewAgent`) when it was trained with
+    pitch and roll in its state or with another depth camera."""
+    from .store import AgentError, load_policy, read_agent_info
 
     space = env.observation_space
     want = read_agent_info(folder).get("observation_space", {}).get("state", {}).get("shape")
-    if want == [6] and space["state"].shape == (4,):
-        import gymnasium as gym
+    attitude = want == [6] and space["state"].shape == (4,)
+    depth = _trained_depth(folder, env)
+    if not attitude and depth is None:
+        return load_policy(folder, space, env.action_space, name=folder.name, greedy=greedy)
+    import gymnasium as gym
 
+    spaces = dict(space.spaces)
+    if attitude:
         st = space["state"]
-        six = gym.spaces.Box(np.concatenate([st.low, [-2.0, -2.0]]).astype(np.float32),
-                             np.concatenate([st.high, [2.0, 2.0]]).astype(np.float32), dtype=np.float32)
-        pol = load_policy(folder, gym.spaces.Dict({**space.spaces, "state": six}), env.action_space,
-                          name=folder.name, greedy=greedy)
-        return AttitudeStateAgent(pol)
-    return load_policy(folder, space, env.action_space, name=folder.name, greedy=greedy)
+        spaces["state"] = gym.spaces.Box(np.concatenate([st.low, [-2.0, -2.0]]).astype(np.float32),
+                                         np.concatenate([st.high, [2.0, 2.0]]).astype(np.float32), dtype=np.float32)
+    if depth is not None and (depth.stack, depth.height, depth.width) != space["depth"].shape:
+        raise AgentError(f"{folder}: trained on {depth.stack}×{depth.height}×{depth.width} depth frames, the env "
+                         f"gives {'×'.join(map(str, space['depth'].shape))}; evaluate it with its own --set depth.*")
+    pol = load_policy(folder, gym.spaces.Dict(spaces), env.action_space, name=folder.name, greedy=greedy)
+    return TrainedViewAgent(pol, attitude=attitude, depth=depth)
 
 
 def stochastic_policy(agent) -> Optional[PolicyAgent]:

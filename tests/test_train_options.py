@@ -113,7 +113,7 @@ def _batch(agent, obs):
 
 
 def test_a_state_attitude_agent_drives_a_paper_state_env_as_it_drives_its_own(tmp_path):
-    from agents.evaluate import AttitudeStateAgent, make_agent, run_episode
+    from agents.evaluate import TrainedViewAgent, make_agent, run_episode
     from agents.store import load_policy
     from lunar_env.env import LunarRoverEnv
 
@@ -121,10 +121,40 @@ def test_a_state_attitude_agent_drives_a_paper_state_env_as_it_drives_its_own(tm
     e4 = LunarRoverEnv("scene2", small=True)
     e6 = LunarRoverEnv("scene2", small=True, overrides={"state_attitude": True})
     adapted = make_agent(str(tmp_path / "att"), e4, greedy=True)
-    assert isinstance(adapted, AttitudeStateAgent)
+    assert isinstance(adapted, TrainedViewAgent) and adapted.attitude and adapted.depth_cfg is None
     own = load_policy(tmp_path / "att", e6.observation_space, e6.action_space, greedy=True)
     a = run_episode(e4, adapted, seed=3, map_seed=11, record_path=True)
     b = run_episode(e6, own, seed=3, map_seed=11, record_path=True)
     assert np.array_equal(a["path"], b["path"]) and a["termination"] == b["termination"]
     e4.close()
     e6.close()
+
+
+def test_an_agent_trained_with_another_camera_sees_through_its_own_in_a_shared_env(tmp_path):
+    """A camera ablation is compared on the same env as every other agent: the adapter
+    renders the agent's own camera, so it drives exactly as in its own env."""
+    from agents.evaluate import TrainedViewAgent, make_agent, run_episode
+    from agents.store import load_policy
+    from lunar_env.env import LunarRoverEnv
+
+    tilt = {"depth": {"tilt_deg": 8.0, "mount_height_m": 0.4}}
+    train(_spec(tmp_path, "cam", timesteps=64, overrides=tilt))
+    shared = LunarRoverEnv("scene2", small=True)
+    own_env = LunarRoverEnv("scene2", small=True, overrides=tilt)
+    adapted = make_agent(str(tmp_path / "cam"), shared, greedy=True)
+    assert isinstance(adapted, TrainedViewAgent) and not adapted.attitude
+    assert adapted.depth_cfg == own_env.cfg.depth != shared.cfg.depth
+    own = load_policy(tmp_path / "cam", own_env.observation_space, own_env.action_space, greedy=True)
+    seen = []
+    inner_act = adapted.policy.act
+    adapted.policy.act = lambda obs, env=None: (seen.append(obs["depth"].copy()), inner_act(obs, env))[1]
+    a = run_episode(shared, adapted, seed=3, map_seed=11, record_path=True)
+    b = run_episode(own_env, own, seed=3, map_seed=11, record_path=True)
+    assert np.array_equal(a["path"], b["path"]) and a["termination"] == b["termination"]
+    # What it saw was its own camera's frames, not the shared env's.
+    obs, _ = own_env.reset(seed=3, options={"map_seed": 11})
+    assert np.array_equal(seen[0], obs["depth"])
+    obs_shared, _ = shared.reset(seed=3, options={"map_seed": 11})
+    assert not np.array_equal(seen[0], obs_shared["depth"])
+    shared.close()
+    own_env.close()
