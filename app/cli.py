@@ -548,6 +548,26 @@ def serve_bench(
     _emit(res, as_json, format_report(res))
 
 
+@app.command()
+def soak(
+    minutes: float = typer.Option(60.0, min=0.05, help="How long to run [min] (fractions allowed, e.g. 0.3)."),
+    stage: str = typer.Option("scene1", help="Stage to serve."),
+    agent: str = typer.Option("auto", help="Agent that drives episode after episode (as for serve)."),
+    mode: str = typer.Option("physics", help="Playback dynamics: physics or kinematic."),
+    small: bool = typer.Option(False, help="Use the stage's small variant."),
+    port: int = typer.Option(8095, min=1, max=65535, help="Port for the server under test."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
+) -> None:
+    """Leave the lab serving with a websocket client: RSS over time, episodes, errors; exit 1 on growth > 10 % or any error."""
+    from app.soak import format_report, run as run_soak
+
+    _check_mode(mode)
+    res = run_soak(minutes=minutes, stage=stage, agent=agent, mode=mode, small=small, port=port, log=_log)
+    _emit(res, as_json, format_report(res))
+    if not res["ok"]:
+        raise SystemExit(1)  # a failed soak (growth or errors): not bad input, not a crash
+
+
 # ------------------------------------------------------------------------ sweep
 from app.sweep_cmd import register as _register_sweep  # noqa: E402 - the command's body lives there (issue 14)
 

@@ -232,11 +232,23 @@ class LabSession:
         self.say(f"{self.stage_label()} ready: {self.heightmap.provenance.describe()}")
 
     # ================================================================ lifecycle
+    def preload_agent(self) -> None:
+        """Load the starting agent now, in this thread, so a corrupt one fails before serving.
+
+        Raises:
+            AgentError: its files are missing or corrupt, or it was made for other spaces.
+        """
+        kind, folder = self._agent_catalog[self._initial_agent]
+        agent = self._build_agent(kind, folder)
+        self._loaded.append((self._initial_agent, agent, None))
+        self._preloaded = True
+
     def start(self) -> None:
-        """Start the playback thread (the default agent loads in the background)."""
+        """Start the playback thread (the default agent loads in the background unless preloaded)."""
         if self._thread is not None:
             return
-        self._request_agent(self._initial_agent, quiet=True)
+        if not getattr(self, "_preloaded", False):
+            self._request_agent(self._initial_agent, quiet=True)
         self._thread = threading.Thread(target=self._loop, name="lab-playback", daemon=True)
         self._thread.start()
 

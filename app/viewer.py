@@ -11,16 +11,19 @@ Three threads, one direction of data:
   queues the request. Nothing slow runs in a callback; training runs in a child
   process (:mod:`app.trainer`).
 
-Access. Bound to 127.0.0.1 (the default) every browser is the operator: only this
-machine can connect, and whoever can reach it can run ``lunar-demo`` anyway (a page
-from another origin — any website open in the same browser — is only a visitor). With
+Access (:mod:`app.access`). Bound to 127.0.0.1 (the default) a browser is the operator
+when its page came from this lab's own local address (Host 127.0.0.1, localhost or
+[::1] with the lab's port, and a matching Origin): only this machine can connect, and
+whoever can use it can run ``lunar-demo`` anyway. A page of another site, or a
+DNS-rebinding page that reaches 127.0.0.1 under its own name, only watches. With
 ``--host`` (a classroom: ``--host 0.0.0.0``) visitors watch; only a browser that
 presents the operator token printed at start may change settings, train or save. The
 printed operator URL carries the token in the ``websocket`` query parameter that
 viser's client honours (the server reads it from the websocket request); anyone may
-also type the token into the "Operator token" field. Every control is made per
-browser, disabled for visitors, and every callback checks server-side which browser
-sent it — a crafted message from a visitor is refused like a click.
+also type the token into the "Operator token" field, with a growing wait after wrong
+ones. Every control is made per browser, disabled for visitors, and every callback
+checks server-side which browser sent it — a crafted message from a visitor is refused
+like a click, and a malformed one is skipped with one log line per browser per interval.
 
 No control takes a file-system path: stages, agents and saved names are chosen from
 lists the server made (shipped agents, agents trained or saved under its runs folder).
@@ -33,7 +36,6 @@ import io
 import logging
 import math
 import os
-import secrets
 import signal
 import socket
 import sys
@@ -41,10 +43,10 @@ import threading
 import time
 from pathlib import Path
 from typing import Any, Callable, Optional
-from urllib.parse import parse_qs, quote, urlsplit
 
 import numpy as np
 
+from .access import Access, ViserAdapter, operator_url
 from .panels import Panels
 from .scene import SceneView
 from .session import ASTAR, CHOICES, DEM_STAGE, TELEOP_ACTIONS, LabSession
@@ -52,102 +54,27 @@ from .session import ASTAR, CHOICES, DEM_STAGE, TELEOP_ACTIONS, LabSession
 log = logging.getLogger("lunar_demo.serve")
 
 
-# =========================================================================== access
-class Access:
-    """Who may change things: every browser (local), or only token holders (``--host``)."""
-
-    def __init__(self, required: bool, token: Optional[str] = None) -> None:
-        self.required = bool(required)
-        self.token = token or secrets.token_urlsafe(12)
-        self._operators: set[int] = set()
-        self._lock = threading.Lock()
-
-    def check(self, text: Optional[str]) -> bool:
-        return bool(text) and secrets.compare_digest(str(text).strip(), self.token)
-
-    def admit(self, client_id: int, presented: Optional[str], same_origin: bool = True) -> bool:
-        """Register a browser; returns whether it is an operator.
-
-        Without a token requirement only pages served by this lab count: any other web
-        page open in the lecturer's browser could otherwise script a websocket to
-        127.0.0.1 and drive the lab.
-        """
-        ok = self.check(presented) if self.required else same_origin
-        with self._lock:
-            if ok:
-                self._operators.add(client_id)
-            else:
-                self._operators.discard(client_id)
-        return ok
-
-    def grant(self, client_id: int) -> None:
-        with self._lock:
-            self._operators.add(client_id)
-
-    def forget(self, client_id: int) -> None:
-        with self._lock:
-            self._operators.discard(client_id)
-
-    def is_operator(self, client_id: Optional[int]) -> bool:
-        if client_id is None:
-            return False
-        with self._lock:
-            return client_id in self._operators
-
-
-def _ws_request(server, client):
-    """The websocket handshake request of a browser (viser keeps it on its connection object;
-    not a public API: without it the token field still works and origins are not checked)."""
-    conns = getattr(getattr(server, "_websock_server", None), "_live_connections", None) or {}
-    return getattr(conns.get(client.client_id), "request", None)
-
-
-def presented_token(server, client) -> Optional[str]:
-    """The ``token`` query parameter of a browser's websocket request, if any.
-
-    Viser's client opens its websocket at the URL in its page's ``websocket`` query
-    parameter; the operator URL puts ``?token=…`` there.
-    """
-    path = getattr(_ws_request(server, client), "path", None)
-    if not path:
-        return None
-    return (parse_qs(urlsplit(path).query).get("token") or [None])[0]
-
-
-def same_origin(server, client) -> bool:
-    """Was the websocket opened by a page of this server (or by a non-browser client)?"""
-    req = _ws_request(server, client)
-    headers = getattr(req, "headers", None)
-    if headers is None:
-        return True
-    origin = headers.get("Origin")
-    return origin is None or urlsplit(origin).netloc == headers.get("Host")
-
-
-def operator_url(host: str, port: int, token: str) -> str:
-    ws = f"ws://{host}:{port}/?token={token}"
-    return f"http://{host}:{port}/?websocket={quote(ws, safe='')}"
-
-
 # =========================================================================== per-browser controls
 class ClientControls:
     """One browser's controls, wired to the session (disabled for a visitor)."""
 
-    def __init__(self, viewer: "LabViewer", client, operator: bool) -> None:
+    def __init__(self, viewer: "LabViewer", client, operator: bool, remote: str = "?") -> None:
         self.viewer = viewer
         self.client = client
         self.operator = operator
+        self.remote = remote  # the browser's address: wrong tokens back off per address
         s = viewer.session
         gui = _Recorder(client.gui)
         self.gui = gui
         p = viewer.panels
         self.locked: list[Any] = []  # operator-only handles (drawn disabled for a visitor)
-        self._refused_at = -1e9
+        self._refused_at = self._notified_at = -1e9
         self.follow_yaw: Optional[float] = None
         off = not operator
 
         self.access_md = gui.add_markdown(self._access_text(), order=1)
-        self.token_box = gui.add_text("Operator token", "", visible=off, order=2,
+        # Only a classroom lab has a token to type (a local lab prints none).
+        self.token_box = gui.add_text("Operator token", "", visible=off and viewer.access.required, order=2,
                                       hint="Paste the token printed by `lunar-demo serve` to unlock the controls")
         self.token_box.on_update(self._on_token)
 
@@ -248,12 +175,26 @@ class ClientControls:
         return handle
 
     def _access_text(self) -> str:
-        if not self.viewer.access.required:
-            return "<small>Operator (local server: every browser on this machine may change settings).</small>"
+        """What this browser may do, and how a watcher becomes the operator (nothing echoed from the request)."""
+        a = self.viewer.access
+        if not a.required:
+            if self.operator:
+                return ("<small>**Operator** (local lab): this page was opened from this machine's lab address, so "
+                        "it may change settings, train and save.</small>")
+            why = a.why_watching(self.client.client_id) or "this page did not come from this lab's local address"
+            return (f"<small>**Watching** (read-only): {why}, so this browser may only watch; its controls are "
+                    f"locked. To change settings, open http://127.0.0.1:{a.port}/ in a browser on the machine that "
+                    "runs the lab.</small>")
         if self.operator:
             return "<small>**Operator**: you may change settings, train and save.</small>"
         return ("<small>**Watching** (read-only): controls are locked. The lecturer's browser holds the operator "
-                "token.</small>")
+                "token; with it, paste it into 'Operator token' below.</small>")
+
+    def _watch_only_text(self) -> str:
+        if self.viewer.access.required:
+            return "This browser cannot change the lab: it has no operator token."
+        return (f"This page did not come from this lab's local address; open http://127.0.0.1:"
+                f"{self.viewer.access.port}/ on the lab's machine to change settings.")
 
     def _wire(self, handle, fn: Callable[..., str], click: bool = False) -> None:
         """Attach ``fn`` behind the server-side operator check."""
@@ -267,9 +208,12 @@ class ClientControls:
                 if now - self._refused_at > 10.0:  # one line per browser per 10 s, not a flood
                     self._refused_at = now
                     log.warning("refused a change from watch-only browser %s", event.client_id)
-                if event.client is not None:
-                    event.client.add_notification("Watch only", "This browser cannot change the lab: it has no "
-                                                  "operator token.", auto_close_seconds=4, color="red")
+                # A notification is a new message each time: one per browser per 2 s, so a
+                # client that floods changes and never reads cannot pile them up.
+                if event.client is not None and now - self._notified_at > 2.0:
+                    self._notified_at = now
+                    event.client.add_notification("Watch only", self._watch_only_text(), auto_close_seconds=4,
+                                                  color="red")
                 self.sync(force=True)
                 return
             try:
@@ -304,13 +248,18 @@ class ClientControls:
     def _on_token(self, event) -> None:
         if event.client_id is None or event.client_id != self.client.client_id:
             return
-        if self.viewer.access.check(self.token_box.value):
-            self.viewer.access.grant(self.client.client_id)
+        access = self.viewer.access
+        if not access.required or not self.token_box.value:
+            return
+        ok, msg = access.try_token(self.remote, self.token_box.value)
+        if ok:
+            access.grant(self.client.client_id)
             self.viewer.rebuild_controls(self.client)
             self.client.add_notification("Unlocked", "This browser is now an operator.", auto_close_seconds=4)
-        elif self.token_box.value:
-            self.client.add_notification("Wrong token", "That is not the operator token.", auto_close_seconds=4,
-                                         color="red")
+        else:
+            if "wait" in msg.lower():
+                log.warning("wrong operator tokens from %s: backing off", self.remote)
+            self.client.add_notification("Wrong token", msg, auto_close_seconds=4, color="red")
 
     def remove(self) -> None:
         """Take this browser's controls off its page (before making an operator's set)."""
@@ -360,18 +309,23 @@ class LabViewer:
         import viser
 
         self.session = session
-        self.access = Access(token_required, token)
         self.scene_hz, self.gui_hz = float(scene_hz), float(gui_hz)
         with contextlib.redirect_stdout(io.StringIO()):  # viser's banner shows a URL without the token
             self.server = viser.ViserServer(host=host, port=port, label="lunar-demo lab", verbose=False)
         self.host = host
         self.port = self.server.get_port()
+        self.adapter = ViserAdapter(self.server)  # the handshake of each browser; malformed messages skipped
+        self.access = Access(token_required, token, host=host, port=self.port)
         self.server.gui.configure_theme(control_width="large", dark_mode=True, show_share_button=False,
                                         brand_color=(230, 180, 40))
         self.scene = SceneView(self.server, max_vertices=max_vertices)
         self.panels = Panels(self.server)
         self.clients: dict[int, ClientControls] = {}
         self._clients_lock = threading.Lock()
+        # The shared tab handles admit one `with` at a time: browsers connecting together
+        # (viser runs connect callbacks in a thread pool) and the publisher making a plot
+        # take turns, else a visitor's controls fail half-made.
+        self._tabs_lock = threading.RLock()
         self._stop = threading.Event()
         self._thread: Optional[threading.Thread] = None
         self.scene_updates = 0  # frames sent (for tests and the benchmark)
@@ -401,12 +355,15 @@ class LabViewer:
 
     # ------------------------------------------------------------------ clients
     def _on_connect(self, client) -> None:
-        op = self.access.admit(client.client_id, presented_token(self.server, client), same_origin(self.server, client))
-        log.info("browser %s connected (%s)", client.client_id, "operator" if op else "watching")
+        hs = self.adapter.handshake(client.client_id)
+        op = self.access.admit(client.client_id, hs)
+        why = "" if op else self.access.why_watching(client.client_id)
+        log.info("browser %s connected (%s)", client.client_id, "operator" if op else f"watching: {why}")
         cam = self._chase_pose(self.session.frame.snap, None)
         client.camera.position, client.camera.look_at = cam[0], cam[1]
         client.camera.up_direction = (0.0, 0.0, 1.0)
-        ctl = ClientControls(self, client, op)
+        with self._tabs_lock:
+            ctl = ClientControls(self, client, op, remote=hs.remote if hs is not None else "?")
         with self._clients_lock:
             self.clients[client.client_id] = ctl
 
@@ -416,7 +373,9 @@ class LabViewer:
             old = self.clients.pop(client.client_id, None)
         if old is not None:
             old.remove()
-        ctl = ClientControls(self, client, self.access.is_operator(client.client_id))
+        with self._tabs_lock:
+            ctl = ClientControls(self, client, self.access.is_operator(client.client_id),
+                                 remote=old.remote if old is not None else "?")
         with self._clients_lock:
             self.clients[client.client_id] = ctl
 
@@ -498,7 +457,8 @@ class LabViewer:
                     self._follow_cameras(f.snap)
                 if now - last_gui >= 1.0 / self.gui_hz:
                     last_gui = now
-                    self._publish_gui(f)
+                    with self._tabs_lock:
+                        self._publish_gui(f)
             except Exception:  # noqa: BLE001 - the publisher must outlive a bad frame
                 log.exception("publishing failed")
                 self._stop.wait(0.2)
@@ -646,6 +606,11 @@ def serve(
         stop: an event that ends the server when set (tests).
     """
     t0 = time.perf_counter()
+    if threading.current_thread() is threading.main_thread():
+        # Ctrl-C must stop the lab. Started in the background of a non-interactive shell
+        # (`lunar-demo serve &` in a script) the process inherits SIGINT ignored, and
+        # Python then keeps SIG_IGN instead of installing its handler (as train does).
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     runs_dir = Path(runs_dir) if runs_dir is not None else Path("runs") / f"serve-{time.strftime('%Y%m%d-%H%M%S')}"
     _setup_logging()
     dem_hm = None
@@ -658,6 +623,19 @@ def serve(
     if dem_hm is not None:
         dem_hm = _stage_dem(dem_hm, seed)
     session = LabSession(stage=stage, agent=agent, mode=mode, small=small, dem=dem_hm, runs_dir=runs_dir, seed=seed)
+    if agent not in _BUILTIN_START_AGENTS:
+        # An agent the user named must drive: a corrupt one refuses the start (as eval does),
+        # rather than a lab in which nothing ever moves.
+        try:
+            session.preload_agent()
+        except BaseException as exc:
+            session.close()
+            from agents.store import AgentError
+
+            if isinstance(exc, AgentError):
+                raise AgentError(f"--agent {agent}: {exc}. The lab did not start: pick another agent "
+                                 "(auto, astar, a shipped name) or retrain or restore this one.") from None
+            raise
     file_log = _log_to_file(runs_dir)  # only once the input proved good: a typo leaves no empty run folder behind
     try:
         viewer = LabViewer(session, host=host or "127.0.0.1", port=port, token_required=host is not None, token=token)
@@ -701,6 +679,9 @@ def serve(
         viewer.close()
         logging.getLogger("lunar_demo").removeHandler(file_log)
         file_log.close()
+
+
+_BUILTIN_START_AGENTS = ("auto", "astar", "random", "teleop", "keyboard")
 
 
 def _stage_dem(dem, seed: int):
