@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -105,16 +106,18 @@ def test_the_two_global_cubes_agree():
 
 
 # ========================================================================== GeoTIFF
-def _write_tiff(path: Path, data: np.ndarray, scale=(2.0, 2.0, 0.0), nodata: str | None = None, **kw) -> Path:
-    import tifffile
+def _write_tiff(path: Path, data: np.ndarray, scale=(2.0, 2.0, 0.0), nodata: str | None = None) -> Path:
+    """A GeoTIFF written by GDAL: pixel scale + upper-left tie point (1000, 2000), GDAL_NODATA."""
+    import rasterio
+    from rasterio.transform import Affine
 
-    extratags = []
-    if scale is not None:
-        extratags.append((33550, "d", 3, tuple(scale), False))
-        extratags.append((33922, "d", 6, (0.0, 0.0, 0.0, 1000.0, 2000.0, 0.0), False))
-    if nodata is not None:
-        extratags.append((42113, "s", 0, nodata, False))
-    tifffile.imwrite(path, data, extratags=extratags, **kw)
+    data = data if data.ndim == 3 else data[None]
+    kw = {} if scale is None else {"transform": Affine(scale[0], 0.0, 1000.0, 0.0, -scale[1], 2000.0)}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", rasterio.errors.NotGeoreferencedWarning)  # scale=None: no georeferencing
+        with rasterio.open(path, "w", driver="GTiff", width=data.shape[2], height=data.shape[1], count=data.shape[0],
+                           dtype=data.dtype, nodata=None if nodata is None else float(nodata), **kw) as ds:
+            ds.write(data)
     return path
 
 
@@ -160,12 +163,8 @@ def test_geotiff_without_pixel_scale_needs_cell_m(tmp_path):
 
 
 def test_geotiff_multiband_needs_a_band(tmp_path):
-    import tifffile
-
-    data = np.stack([np.full((5, 5), 1.0, np.float32), np.full((5, 5), 2.0, np.float32)], axis=-1)
-    f = tmp_path / "rgb.tif"
-    scale = [(33550, "d", 3, (1.0, 1.0, 0.0), False)]
-    tifffile.imwrite(f, data, photometric="minisblack", planarconfig="contig", extratags=scale)
+    data = np.stack([np.full((5, 5), 1.0, np.float32), np.full((5, 5), 2.0, np.float32)])
+    f = _write_tiff(tmp_path / "rgb.tif", data, scale=(1.0, 1.0, 0.0))
     with pytest.raises(DemError, match="band=0") as e:
         read_dem(f)
     assert str(f) in str(e.value)
@@ -669,3 +668,79 @@ def test_absurd_cell_sizes_are_refused(tmp_path, cell):
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2, r.stderr
     assert "1 mm to 100 km" in r.stderr and "Traceback" not in r.stderr
+
+
+# ====================================================================== the GDAL port's exactness
+# sha256 of the float32 heights today's reader (before the port to rasterio) gave for the
+# shared DEMs: the port must reproduce them bit for bit.
+_GOLDEN = {
+    SHOEMAKER: "d3e1ba5a050914b09989385637d5432674872af4f4a03c51bb126764c8ac66fd",
+    LDEM4: "4f6974e14fbc4e805d4d659714c89ffe8da896ea15be6c67e32d79f87658e001",
+    WAC: "df3ef1a922a1f14c5a4a30d49c1ee5ae45c5c6c7e80be94e553754a0a59f75da",
+}
+
+
+@pytest.mark.parametrize("path", list(_GOLDEN), ids=["shoemaker", "ldem_4", "wac_gld100"])
+def test_shared_dems_are_exactly_gdal_plus_the_documented_rules(path):
+    """Heights = GDAL's raw × scale + offset (float64), − the radius for radius files, as float32, rows
+    flipped; and identical, byte for byte, to what the hand-written reader gave before the port."""
+    import hashlib
+
+    import rasterio
+
+    hm = read_dem(_need(path))
+    with rasterio.open(path) as ds:
+        raw, scale, offset, nodata = ds.read(1), ds.scales[0], ds.offsets[0], ds.nodata
+        cell = abs(ds.transform.a)
+    assert nodata is not None and not np.isin(raw, [nodata]).any() and not np.isnan(raw).any()  # nothing to fill
+    radius = 1_737_400.0 if abs(offset - 1_737_400.0) < 17_374.0 else 0.0  # ISIS Base = 1737400: radii
+    expect = (raw.astype(np.float64) * scale + (offset - radius)).astype(np.float32)[::-1]
+    assert hm.heights.dtype == np.float32 and np.array_equal(hm.heights, expect)
+    assert float(np.abs(hm.heights.astype(np.float64) - expect).max()) == 0.0
+    assert hm.cell == cell
+    assert hashlib.sha256(hm.heights.tobytes()).hexdigest() == _GOLDEN[path]
+
+
+def test_a_tiff_bottom_up_transform_is_not_flipped(tmp_path):
+    import rasterio
+    from rasterio.transform import Affine
+
+    data = np.arange(12, dtype=np.float32).reshape(3, 4)
+    with rasterio.open(tmp_path / "up.tif", "w", driver="GTiff", width=4, height=3, count=1, dtype="float32",
+                       transform=Affine(2.0, 0, 0, 0, 2.0, 0)) as ds:
+        ds.write(data, 1)
+    hm = read_dem(tmp_path / "up.tif")
+    np.testing.assert_array_equal(hm.heights, data)
+    assert hm.cell == 2.0
+
+
+def test_sidecar_files_beside_a_dem_change_nothing(tmp_path):
+    """GDAL's PAM .aux.xml could rescale a GeoTIFF; the reader runs GDAL with PAM and sibling scans off."""
+    f = _write_tiff(tmp_path / "d.tif", np.full((4, 4), 3.0, np.float32))
+    (tmp_path / "d.tif.aux.xml").write_text(
+        '<PAMDataset><PAMRasterBand band="1"><Offset>1000</Offset><Scale>10</Scale></PAMRasterBand></PAMDataset>')
+    assert float(read_dem(f).heights.mean()) == 3.0
+
+
+def test_label_files_are_checked_before_gdal_opens_them(tmp_path):
+    (tmp_path / "X.IMG").write_bytes(np.zeros(9, "<i2").tobytes())
+    header = '^IMAGE_HEADER = "../../etc/passwd"\r\n'
+    (tmp_path / "X.LBL").write_text(_pds_label(3, 3, "LSB_INTEGER", 16, header=header))
+    _assert_refused(tmp_path / "X.LBL", "outside the label's folder")
+    cube = _write_cube(tmp_path / "d.cub", np.zeros((4, 4), np.int16), isis_type="SignedWord", dtype="<i2", tile=None)
+    cube.write_bytes(cube.read_bytes().replace(b"    StartByte   = 4097\n", b'    ^Core = "../x.cub"\n', 1))
+    _assert_refused(cube, "detached ISIS3 label")
+
+
+def test_fetch_checks_the_sha256_and_refetches_a_bad_cached_copy(tmp_path):
+    import hashlib
+
+    src = _write_tiff(tmp_path / "tile.tif", np.ones((4, 4), np.float32))
+    good = hashlib.sha256(src.read_bytes()).hexdigest()
+    cache = tmp_path / "cache"
+    with pytest.raises(DemError, match="does not match its SHA-256"):
+        fetch(src.as_uri(), cache, sha256="0" * 64)
+    assert not list(cache.iterdir())  # nothing half-written or unverified is kept
+    got = fetch(src.as_uri(), cache, sha256=good)
+    got.write_bytes(b"corrupted")  # a damaged cache entry is noticed and downloaded again
+    assert fetch(src.as_uri(), cache, sha256=good).read_bytes() == src.read_bytes()
