@@ -637,8 +637,9 @@ def run_sweep(spec: SweepSpec, progress: Optional[Callable[[dict[str, Any]], Non
     call did: trials run, failed, seconds, overhead per trial).
 
     Args:
-        progress: called with ``{"done", "total", "failed", "running", "eta_s", "elapsed_s",
-            "trial"}`` when a trial starts or ends (``trial``: its row, see :func:`read_trials`).
+        progress: called once with ``{"event": "plan", ...}`` (:func:`plan`'s counts, ``jobs``),
+            then with ``{"done", "total", "failed", "running", "eta_s", "elapsed_s", "trial"}``
+            when a trial starts or ends (``trial``: the ended one's row, see :func:`read_trials`).
         trial_fn: what a worker runs for a job (:func:`run_trial`; tests pass a stand-in).
             It must be importable by name (a module-level function).
         stop: when set, no new trial starts; running ones finish.
@@ -663,14 +664,23 @@ def run_sweep(spec: SweepSpec, progress: Optional[Callable[[dict[str, Any]], Non
         return {**sweep_report(study, spec.storage), "run": run}
 
     cpus = max(1, spec.n_envs or _preset_envs(spec))
-    pool: Any
-    if spec.backend == "ray":
-        pool = RayPool(trial_fn, cpus, spec.ray_address, local_cpus=(spec.jobs * cpus) if spec.jobs else None)
-        jobs = spec.jobs or pool.capacity(cpus)
-    else:
-        pool = LocalPool(trial_fn)
-        jobs = spec.jobs or 1
+    stopped_by: list[str] = []
+    handlers = _take_signals(stopped_by)
+    pool: Any = None
+    try:
+        if spec.backend == "ray":
+            pool = RayPool(trial_fn, cpus, spec.ray_address, local_cpus=(spec.jobs * cpus) if spec.jobs else None)
+            jobs = spec.jobs or pool.capacity(cpus)
+        else:
+            pool = LocalPool(trial_fn)
+            jobs = spec.jobs or 1
+    except BaseException:
+        _restore_signals(handlers)
+        raise
     run["jobs"] = jobs
+    if progress:
+        progress({"event": "plan", **todo, "jobs": jobs, "backend": spec.backend, "study": spec.study,
+                  "storage": spec.storage})
     driver = {"host": socket.gethostname(), "pid": os.getpid()}
     inflight: dict[int, tuple[Any, dict[str, Any], float]] = {}
     new_left = todo["new_points"]
@@ -744,11 +754,14 @@ def run_sweep(spec: SweepSpec, progress: Optional[Callable[[dict[str, Any]], Non
             for number, ok, payload in pool.wait(timeout=1.0):
                 finish(number, ok, payload)
     except KeyboardInterrupt:
+        n_running = len(inflight)
         _stop_running(study, pool, inflight)
         raise KeyboardInterrupt({"study": spec.study, "storage": spec.storage, "ran": run["ran"],
-                                 "failed": run["failed"] + len(inflight)}) from None
+                                 "failed": run["failed"] + n_running,
+                                 "signal": stopped_by[0] if stopped_by else "SIGINT"}) from None
     finally:
         pool.close()
+        _restore_signals(handlers)
     run["wall_s"] = time.perf_counter() - t_start
     run["loop_s"] = time.perf_counter() - t_loop
     run["trial_wall_s"] = walls
@@ -756,21 +769,42 @@ def run_sweep(spec: SweepSpec, progress: Optional[Callable[[dict[str, Any]], Non
     return {**sweep_report(study, spec.storage), "run": run}
 
 
+def _take_signals(stopped_by: list[str]) -> Optional[tuple[Any, Any]]:
+    """In the main thread: Ctrl-C raises KeyboardInterrupt, and so does SIGTERM (``kill``),
+    so either leaves the study consistent. Returns the old handlers (None elsewhere)."""
+    if threading.current_thread() is not threading.main_thread():
+        return None
+
+    def on_term(signum: int, frame: Any) -> None:
+        stopped_by.append("SIGTERM")
+        raise KeyboardInterrupt("SIGTERM")
+
+    # A process started in the background of a non-interactive shell inherits SIGINT
+    # ignored (see agents/train.py); a sweep must still stop on Ctrl-C / kill -INT.
+    return signal.signal(signal.SIGINT, signal.default_int_handler), signal.signal(signal.SIGTERM, on_term)
+
+
+def _restore_signals(handlers: Optional[tuple[Any, Any]]) -> None:
+    if handlers is not None:
+        signal.signal(signal.SIGINT, handlers[0])
+        signal.signal(signal.SIGTERM, handlers[1])
+
+
 def _stop_running(study, pool, inflight: dict[int, tuple[Any, dict, float]]) -> None:
-    """Ctrl-C: stop the running trials and mark them failed, ignoring further Ctrl-C meanwhile."""
+    """Ctrl-C: stop the running trials and mark them failed, ignoring further signals meanwhile."""
     from optuna.trial import TrialState
 
     main = threading.current_thread() is threading.main_thread()
-    old = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+    old = (signal.signal(signal.SIGINT, signal.SIG_IGN), signal.signal(signal.SIGTERM, signal.SIG_IGN)) if main else None
     try:
-        pool.cancel_all()
+        if pool is not None:
+            pool.cancel_all()
         for trial, job, _ in inflight.values():
-            trial.set_user_attr("error", "interrupted (Ctrl-C); re-run the sweep to run it again")
+            trial.set_user_attr("error", "interrupted (Ctrl-C or kill); re-run the sweep to run it again")
             study.tell(trial, state=TrialState.FAIL)
         inflight.clear()
     finally:
-        if main:
-            signal.signal(signal.SIGINT, old)
+        _restore_signals(old)
 
 
 def _preset_envs(spec: SweepSpec) -> int:

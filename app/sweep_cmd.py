@@ -189,7 +189,7 @@ def sweep(
     s, skinds = parse_search(search, algo, preset)
     kinds.update(skinds)
     overrides = parse_settings(set_)
-    hyper = parse_hyper(algo, preset, hp)
+    hyper = parse_hyper(algo, preset, hp) if hp else {}  # it imports torch (seconds) even for no --hp
     clash = [n for n in list(g) + list(s) if n in hyper or (kinds[n] == "env" and _has(overrides, n))]
     if clash:
         raise UserError(f"{', '.join(clash)} is both swept and fixed (--set/--hp); drop one of them")
@@ -199,6 +199,11 @@ def sweep(
 
         init_path = str(resolve_agent_path(str(init)).resolve())
     if backend == "ray":
+        import importlib.util
+
+        if importlib.util.find_spec("ray") is None:
+            raise UserError("--backend ray needs Ray, an extra: pip install \"lunar-demo[ray]\" (or pip install "
+                            "\"ray[default]\"), or use --backend local")
         try:
             check_ray_address(ray_address or "")
         except SweepError as exc:
@@ -221,6 +226,16 @@ def sweep(
         task = bar.add_task("sweep", total=None, running=0, failed=0, eta="—")
 
         def on_progress(d: dict[str, Any]) -> None:
+            if d.get("event") == "plan":
+                line = (f"sweep: study {d['study']} ({d['storage']}): {d['to_run']} trial(s) to run, {d['complete']} "
+                        f"complete" + (f", {d['stale_failed']} left running by a stopped sweep marked failed"
+                                        if d["stale_failed"] else "")
+                        + f"; {d['jobs']} at once ({d['backend']})")
+                if console.is_terminal:
+                    console.log(line)
+                else:
+                    _log(line)
+                return
             bar.update(task, completed=d["done"], total=d["total"], running=d["running"], failed=d["failed"],
                        eta=_duration(d["eta_s"]))
             row = d.get("trial")
@@ -243,9 +258,11 @@ def sweep(
             raise UserError(str(exc)) from None
         except KeyboardInterrupt as exc:
             info = exc.args[0] if exc.args and isinstance(exc.args[0], dict) else {}
-            _log(f"interrupted: {info.get('ran', 0)} trial(s) finished and kept, {info.get('failed', 0)} marked failed "
-                 f"in study {spec.study} ({spec.storage}); run the same command again to run what is missing")
-            raise SystemExit(130)
+            term = info.get("signal") == "SIGTERM"
+            _log(f"{'terminated (SIGTERM)' if term else 'interrupted'}: {info.get('ran', 0)} trial(s) finished and "
+                 f"kept, {info.get('failed', 0)} marked failed in study {spec.study} ({spec.storage}); run the same "
+                 "command again to run what is missing")
+            raise SystemExit(143 if term else 130)
     run = res.pop("run")
     plots = []
     if plot is not None:

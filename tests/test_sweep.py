@@ -239,3 +239,21 @@ def test_pareto_front():
             {"number": 2, "success_rate": 0.7, "slip_rate_measured": 0.03},  # dominated by both
             {"number": 3, "success_rate": 0.9, "slip_rate_measured": 0.02}]  # ties with 0: both kept
     assert pareto_front(rows) == [0, 1, 3]
+
+
+def test_a_sweep_stops_on_ctrl_c_and_kill_even_when_started_with_ctrl_c_ignored():
+    from agents.sweep import _restore_signals, _take_signals
+
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)  # as for `cmd &` in a non-interactive shell
+    try:
+        stopped: list[str] = []
+        handlers = _take_signals(stopped)
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(1)
+        assert stopped == ["SIGTERM"]
+        _restore_signals(handlers)
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, old)
