@@ -247,10 +247,12 @@ MALFORMED = [
 ]
 
 
-def test_malformed_messages_are_skipped_without_tracebacks(local_viewer, session, capfd, caplog):
+def test_malformed_messages_are_skipped_without_tracebacks(local_viewer, session, capfd, caplog, monkeypatch):
     """Issue 12, Security 3: each one printed a traceback and dropped the connection."""
-    from app.access import BAD_MESSAGES
+    from app import access
 
+    BAD_MESSAGES = access.BadMessageLog()  # a fresh interval: client ids restart at 0 on every server
+    monkeypatch.setattr(access, "BAD_MESSAGES", BAD_MESSAGES)
     v = local_viewer
     c = RawClient(f"ws://127.0.0.1:{v.port}/")
     slider = c.gui(ALPHA)
