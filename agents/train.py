@@ -9,7 +9,11 @@ of the budget is spent), and checkpoints atomically. Stage changes go through
 A run folder holds:
 - ``agent.json`` + ``policy.pt``: the final policy, weights only (what ships);
 - ``after_<stage>/``: the policy as it left each stage;
-- ``checkpoint/model.zip`` + ``progress.json``: the full state for ``--resume``;
+- ``checkpoint/`` (``model.zip``, ``reward_stats.pkl``, ``state.json``): the full state
+  for ``--resume``, and ``checkpoint.prev/``, the one before it. A checkpoint is written
+  whole into a temporary folder and then renamed into place, so a kill -9 at any moment
+  leaves at least one intact; ``--resume`` takes the newest intact one and says so when
+  that is not the newest. ``progress.json`` mirrors the newest checkpoint's state;
 - ``config.yaml``: the resolved settings of every stage, the preset, the command and
   the git revision; ``episodes.csv``: one row per training episode (Figure 7);
 - ``tb/``: TensorBoard logs.
@@ -22,6 +26,7 @@ import dataclasses
 import json
 import math
 import os
+import shutil
 import signal
 import sys
 import threading
@@ -63,6 +68,7 @@ class TrainSpec:
     window: int = 50  # episodes in the promotion window
     new_map_every: int = 10  # fresh procedural map every N resets (generalisation)
     checkpoint_every: int = 20_000  # [steps]
+    checkpoint_every_s: float = 300.0  # [s] also checkpoint after this much wall time (SIGKILL loses at most this)
     snapshot_every: int = 0  # [steps] also write the live policy to <out>/live/ (0 = never; the viewer uses it)
     max_buffer_gb: float = 4.0  # refuse DQN replay buffers larger than this
     overrides: dict[str, Any] = field(default_factory=dict)  # env settings for every stage
@@ -114,6 +120,12 @@ def _worker_env(stage: str, mode: str, small: bool, overrides: dict[str, Any]):
 
 def _env_factory(stage: str, mode: str, small: bool, overrides: dict[str, Any], seed: int):
     def make():
+        # A SIGTERM to the whole process group (systemd, a closing terminal) must leave
+        # the workers running until the trainer has saved; it then kills them itself.
+        try:
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        except ValueError:
+            pass
         env = _worker_env(stage, mode, small, overrides)
         env.reset(seed=seed)
         return env
@@ -191,7 +203,9 @@ class CurriculumCallback(BaseCallback):
         self.t_start = time.perf_counter()
         self.steps_at_start = 0
         self.last_ckpt = state.timesteps
+        self.t_last_ckpt = time.monotonic()
         self.last_snapshot = state.timesteps
+        self.total = spec.timesteps  # the steps the run will end at (set by train(): whole rollouts)
         self.recent: list[dict[str, Any]] = []
         self._norm = None  # the VecNormalize wrapper, if any (set at training start)
         csv_path = out / "episodes.csv"
@@ -225,7 +239,8 @@ class CurriculumCallback(BaseCallback):
                 self._log_episode(stage, rec)
         if self._should_promote():
             self._promote()
-        if self.state.timesteps - self.last_ckpt >= self.spec.checkpoint_every:
+        if (self.state.timesteps - self.last_ckpt >= self.spec.checkpoint_every
+                or time.monotonic() - self.t_last_ckpt >= self.spec.checkpoint_every_s):
             self.save_checkpoint()
         if self.spec.snapshot_every and self.state.timesteps - self.last_snapshot >= self.spec.snapshot_every:
             self.last_snapshot = self.state.timesteps
@@ -298,20 +313,18 @@ class CurriculumCallback(BaseCallback):
         save_policy(self.model, folder, self.spec.algo, self.preset_cfg, meta)
 
     def save_checkpoint(self) -> None:
-        ck = self.out / "checkpoint"
-        ck.mkdir(parents=True, exist_ok=True)
-        atomic_save_model(self.model, ck / "model.zip")
-        _save_reward_stats(self.training_env, ck / "reward_stats.pkl")
-        self.last_ckpt = self.state.timesteps
         self._csv_file.flush()
-        write_state(self.out, self.state, extra_wall=time.perf_counter() - self.t_start)
+        write_checkpoint(self.model, self.training_env, self.out, self.state,
+                         extra_wall=time.perf_counter() - self.t_start)
+        self.last_ckpt = self.state.timesteps
+        self.t_last_ckpt = time.monotonic()
 
     def report(self) -> dict[str, Any]:
         el = max(time.perf_counter() - self.t_start, 1e-9)
         logger_vals = getattr(self.model.logger, "name_to_value", {})
         return {
             "timesteps": self.state.timesteps,
-            "total": self.spec.timesteps,
+            "total": self.total,
             "stage": self.spec.stages[self.state.stage_index],
             "episodes": self.state.episodes,
             "success_rate": self.success_rate(),
@@ -508,6 +521,176 @@ def write_state(out: Path, state: TrainState, extra_wall: float = 0.0) -> None:
     atomic_write_text(out / "progress.json", json.dumps(d, indent=2) + "\n")
 
 
+CHECKPOINT, PREVIOUS = "checkpoint", "checkpoint.prev"
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def write_checkpoint(model, vec, out: Path, state: TrainState, extra_wall: float = 0.0) -> None:
+    """Write a whole checkpoint and rotate: ``checkpoint/`` becomes ``checkpoint.prev/``.
+
+    The files go into a temporary folder first (each written atomically and synced),
+    which is then renamed into place: at every instant, a kill -9 leaves the newest
+    complete checkpoint in ``checkpoint/`` or, between the two renames, in
+    ``checkpoint.prev/``. ``progress.json`` is then updated for readers.
+    """
+    out = Path(out)
+    tmp = out / f".checkpoint-{os.getpid()}.tmp"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    atomic_save_model(model, tmp / "model.zip")
+    _save_reward_stats(vec, tmp / "reward_stats.pkl")
+    d = dataclasses.asdict(state)
+    d["wall_s"] = state.wall_s + extra_wall
+    atomic_write_text(tmp / "state.json", json.dumps(d, indent=2) + "\n")
+    _fsync_dir(tmp)
+    cur, prev = out / CHECKPOINT, out / PREVIOUS
+    if cur.exists():
+        if prev.exists():
+            shutil.rmtree(prev)
+        os.replace(cur, prev)
+    os.replace(tmp, cur)
+    _fsync_dir(out)
+    write_state(out, state, extra_wall=extra_wall)
+
+
+def _checkpoint_problem(ck: Path, legacy_state: Optional[Path] = None) -> tuple[Optional[str], Optional[TrainState]]:
+    """(None, state) for an intact checkpoint folder, else (what is wrong, None)."""
+    import pickle
+    import zipfile
+
+    model = ck / "model.zip"
+    if not model.is_file():
+        return f"{ck.name}/model.zip is missing", None
+    try:
+        with zipfile.ZipFile(model) as z:
+            bad = z.testzip()  # reads every member and checks its CRC
+            if bad is not None:
+                return f"{ck.name}/model.zip is corrupt ({bad} fails its checksum)", None
+            if "data" not in z.namelist():
+                return f"{ck.name}/model.zip is not an SB3 model (no 'data' member)", None
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError) as exc:
+        return f"{ck.name}/model.zip is truncated or corrupt ({type(exc).__name__}: {exc})", None
+    stats = ck / "reward_stats.pkl"
+    if stats.is_file():
+        try:
+            pickle.loads(stats.read_bytes())
+        except Exception as exc:  # noqa: BLE001 - any unpickling failure means corrupt
+            return f"{ck.name}/reward_stats.pkl is corrupt ({type(exc).__name__})", None
+    st = ck / "state.json"
+    if not st.is_file():
+        st = legacy_state  # a run folder from before rotation: progress.json goes with checkpoint/
+    if st is None or not st.is_file():
+        return f"{ck.name}/state.json is missing", None
+    try:
+        return None, TrainState(**json.loads(st.read_text()))
+    except (OSError, ValueError, TypeError) as exc:
+        return f"{st.relative_to(ck.parent)} is unreadable ({type(exc).__name__}: {exc})", None
+
+
+def find_checkpoint(out: Path) -> tuple[Path, TrainState, list[str]]:
+    """The newest intact checkpoint of a run: (folder, its state, problems with newer ones).
+
+    Raises:
+        TrainError: none is intact (one paragraph naming what is wrong with each).
+    """
+    out = Path(out)
+    problems: list[str] = []
+    for name in (CHECKPOINT, PREVIOUS):
+        why, state = _checkpoint_problem(out / name, out / "progress.json" if name == CHECKPOINT else None)
+        if why is None and state is not None:
+            return out / name, state, problems
+        problems.append(why or f"{name} is unusable")
+    raise TrainError(
+        f"{out} holds no intact checkpoint to resume: {'; '.join(problems)}. The run cannot continue; "
+        f"start it again in a new folder (its command is in {out / 'config.yaml'})"
+    )
+
+
+def _trim_episodes(out: Path, timesteps: int) -> None:
+    """Drop episodes.csv rows logged after the checkpoint a run resumes from."""
+    path = out / "episodes.csv"
+    if not path.is_file():
+        return
+    lines = path.read_text().splitlines(keepends=True)
+    keep = lines[:1]
+    for line in lines[1:]:
+        head = line.split(",", 1)[0]
+        if head.isdigit() and int(head) <= timesteps:
+            keep.append(line)
+    if len(keep) != len(lines):
+        atomic_write_text(path, "".join(keep))
+
+
+def rollout_steps(algo: str, pcfg) -> int:
+    """Env steps SB3 takes between two checks of the budget: PPO collects whole rollouts
+    (n_steps per env), DQN ``train_freq`` steps per env."""
+    per_env = int(pcfg.n_steps) if algo == "ppo" else int(pcfg.train_freq)
+    return max(1, per_env * int(pcfg.n_envs))
+
+
+def planned_timesteps(spec: TrainSpec, pcfg, done: int = 0) -> int:
+    """The step count a run that has ``done`` steps will end at: the budget rounded up to
+    whole rollouts (SB3 never stops inside one)."""
+    unit = rollout_steps(spec.algo, pcfg)
+    left = max(0, int(spec.timesteps) - int(done))
+    return int(done) + -(-left // unit) * unit
+
+
+def _check_out(out: Path, resume: bool) -> None:
+    """An unusable run folder fails now, before any long work, with what to do."""
+    if out.exists() and not out.is_dir():
+        raise TrainError(f"--out {out} is a file, not a folder; choose a folder for the run (it is created if missing)")
+    probe_in = out
+    while not probe_in.exists():  # the nearest existing ancestor must be a writable folder
+        if probe_in.parent == probe_in:
+            break
+        probe_in = probe_in.parent
+    if not probe_in.is_dir():
+        raise TrainError(f"--out {out}: {probe_in} is not a folder, so the run folder cannot be made there; "
+                         "choose another --out")
+    import tempfile
+
+    try:
+        tempfile.TemporaryDirectory(prefix=".lunar-probe-", dir=probe_in).cleanup()
+    except OSError as exc:
+        raise TrainError(f"--out {out}: cannot write in {probe_in} ({type(exc).__name__}: "
+                         f"{exc.strerror or exc}); choose a folder you can write to") from None
+
+
+def _check_spec(spec: TrainSpec) -> None:
+    """Every training option and preset override within the settings table's range."""
+    from lunar_env.settings import check, check_hyper
+
+    for name in ("timesteps", "seed", "checkpoint_every", "checkpoint_every_s", "promote_at", "window",
+                 "max_buffer_gb", "torch_threads"):
+        check(f"train.{name}", getattr(spec, name), where=f"--{name.replace('_', '-')}")
+    check("new_map_every", spec.new_map_every, where="--new-map-every")
+    if spec.n_envs is not None:
+        check("train.n_envs", spec.n_envs, where="--n-envs")
+    check_hyper(spec.algo, spec.hyper)
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread so training saves as it does on Ctrl-C."""
+
+
+def _on_sigterm(signum, frame) -> None:
+    raise Terminated("SIGTERM")
+
+
 def _resolved_config(spec: TrainSpec, preset_cfg) -> dict[str, Any]:
     from curricula import load_stage
     from lunar_env.config import to_dict
@@ -523,32 +706,36 @@ def _resolved_config(spec: TrainSpec, preset_cfg) -> dict[str, Any]:
     }
 
 
-def train(spec: TrainSpec, resume: bool = False, progress: Optional[Callable[[dict[str, Any]], None]] = None,
-          stop: Optional[threading.Event] = None) -> dict[str, Any]:
-    """Train through ``spec.stages``; returns the summary written to ``train.json``.
+def check_run(spec: TrainSpec, resume: bool = False) -> tuple[TrainSpec, TrainState, Path, list[str]]:
+    """The quick checks of a run, before anything slow: the run folder, every option's
+    range, the stages, and (``resume``) the newest intact checkpoint.
+
+    Returns:
+        (the spec to run, i.e. the saved one when resuming; the state to start from; the
+        checkpoint folder to resume from; problems found with newer checkpoints).
 
     Raises:
-        TrainError: bad stage names, a non-empty run folder without ``resume``, or a
-            replay buffer over ``max_buffer_gb``.
-        KeyboardInterrupt: after saving a checkpoint (resume with ``resume=True``).
+        TrainError, ConfigError: what is wrong and what to do, in one paragraph.
     """
     from curricula import load_stage
 
     out = Path(spec.out)
+    ckpt, skipped = out / CHECKPOINT, []
     if resume:
         saved = out / "config.yaml"
-        if not (out / "progress.json").is_file() or not saved.is_file():
+        if not saved.is_file() or not any((out / f).exists() for f in ("progress.json", CHECKPOINT, PREVIOUS)):
             raise TrainError(f"{out} holds no resumable run (no progress.json/config.yaml); start one without --resume")
         old = yaml.safe_load(saved.read_text())["spec"]
         spec = TrainSpec(**{**old, "out": str(out), "command": spec.command or old.get("command", "")})
-        st = json.loads((out / "progress.json").read_text())
-        state = TrainState(**st)
+        ckpt, state, skipped = find_checkpoint(out)
         if state.done or state.timesteps >= spec.timesteps:
             raise TrainError(f"the run in {out} already finished {state.timesteps} of {spec.timesteps} steps")
     else:
+        _check_out(out, resume)
         if out.exists() and any(out.iterdir()):
             raise TrainError(f"run folder {out} is not empty; choose another --out, or pass --resume {out} to continue it")
         state = TrainState()
+    _check_spec(spec)
     for s in spec.stages:
         load_stage(s, small=spec.small)  # unknown stages fail here, with the list of valid ones
     if spec.timesteps < (0 if spec.bc_episodes > 0 else 1):
@@ -562,6 +749,20 @@ def train(spec: TrainSpec, resume: bool = False, progress: Optional[Callable[[di
             raise TrainError(f"unknown --bc-expert {spec.bc_expert!r}; valid experts are: {', '.join(EXPERTS)}")
         if spec.dagger_iters < 0:
             raise TrainError(f"--dagger-iters must be ≥ 0, got {spec.dagger_iters}")
+    return spec, state, ckpt, skipped
+
+
+def train(spec: TrainSpec, resume: bool = False, progress: Optional[Callable[[dict[str, Any]], None]] = None,
+          stop: Optional[threading.Event] = None) -> dict[str, Any]:
+    """Train through ``spec.stages``; returns the summary written to ``train.json``.
+
+    Raises:
+        TrainError: bad stage names, a non-empty run folder without ``resume``, or a
+            replay buffer over ``max_buffer_gb``.
+        KeyboardInterrupt: after saving a checkpoint (resume with ``resume=True``).
+    """
+    spec, state, ckpt, skipped = check_run(spec, resume)
+    out = Path(spec.out)
 
     import torch
 
@@ -577,20 +778,41 @@ def train(spec: TrainSpec, resume: bool = False, progress: Optional[Callable[[di
     (out / "tb").mkdir(exist_ok=True)
     atomic_write_text(out / "config.yaml", yaml.safe_dump(_resolved_config(spec, pcfg), sort_keys=False))
 
+    old_term: Any = None  # the SIGTERM handler to restore (None: not ours to change)
     if threading.current_thread() is threading.main_thread():
         # Ctrl-C must reach the trainer (cloning included). A process started in the
         # background of a non-interactive shell (`cmd &` in a script, as CI runs)
         # inherits SIGINT ignored, and Python then keeps SIG_IGN instead of installing its
         # handler: `bash -c 'python -c "import signal; print(signal.getsignal(2))" &'` prints 1.
         signal.signal(signal.SIGINT, signal.default_int_handler)
+        old_term = signal.signal(signal.SIGTERM, _on_sigterm) or signal.SIG_DFL  # SIGTERM saves as Ctrl-C does
+    if resume:
+        _trim_episodes(out, state.timesteps)
+        for stale in out.glob(".checkpoint-*.tmp"):  # a checkpoint a kill -9 cut short
+            shutil.rmtree(stale, ignore_errors=True)
+        if skipped and progress:
+            progress({"timesteps": state.timesteps, "total": spec.timesteps, "stage": spec.stages[state.stage_index],
+                      "episodes": state.episodes, "success_rate": 0.0, "fps": 0.0,
+                      "event": f"resuming from the previous checkpoint ({ckpt.name}/, {state.timesteps:,} steps): "
+                               + "; ".join(skipped)})
     stage = spec.stages[state.stage_index]
-    vec = make_vec_env(spec, stage, pcfg.n_envs, normalize_reward=bool(getattr(pcfg, "normalize_reward", False)),
-                       gamma=float(getattr(pcfg, "gamma", 0.99)))
+    try:
+        vec = make_vec_env(spec, stage, pcfg.n_envs, normalize_reward=bool(getattr(pcfg, "normalize_reward", False)),
+                           gamma=float(getattr(pcfg, "gamma", 0.99)))
+    except BaseException:
+        if old_term is not None:
+            signal.signal(signal.SIGTERM, old_term)
+        raise
     try:
         if resume:
-            model = ALGO_CLASSES[spec.algo].load(out / "checkpoint" / "model.zip", env=vec, device=spec.device,
-                                                 tensorboard_log=str(out / "tb"))
-            _load_reward_stats(vec, out / "checkpoint" / "reward_stats.pkl")
+            try:
+                model = ALGO_CLASSES[spec.algo].load(ckpt / "model.zip", env=vec, device=spec.device,
+                                                     tensorboard_log=str(out / "tb"))
+            except Exception as exc:  # noqa: BLE001 - SB3/torch raise many kinds on a bad file
+                raise TrainError(f"{ckpt / 'model.zip'} passed its checksums but does not load "
+                                 f"({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}); "
+                                 "start the run again in a new folder") from None
+            _load_reward_stats(vec, ckpt / "reward_stats.pkl")
         else:
             model = make_model(spec.algo, pcfg, vec, spec.seed, tensorboard_log=str(out / "tb"), device=spec.device)
             if spec.init:
@@ -613,25 +835,33 @@ def train(spec: TrainSpec, resume: bool = False, progress: Optional[Callable[[di
             meta["behaviour_cloning"] = {k: bc[k] for k in ("config", "stage", "mode", "episodes", "successes",
                                                             "samples", "wall_s")} | {"final": bc["epochs"][-1], "rounds": bc.get("rounds", [])}
         cb = CurriculumCallback(spec, state, out, meta, progress, stop, pcfg)
+        # SB3 checks the budget only between rollouts: say now where the run will end.
+        cb.total = planned_timesteps(spec, pcfg, state.timesteps)
+        if cb.total != spec.timesteps and state.timesteps < spec.timesteps:
+            unit = rollout_steps(spec.algo, pcfg)
+            how = (f"n_steps {pcfg.n_steps}" if spec.algo == "ppo" else f"train_freq {pcfg.train_freq}")
+            msg = (f"budget: {spec.algo.upper()} learns from whole rollouts of {unit:,} steps ({how} × "
+                   f"{pcfg.n_envs} env(s)), so the run ends at {cb.total:,} steps, not {spec.timesteps:,}")
+            if progress:
+                progress({"timesteps": state.timesteps, "total": cb.total, "stage": stage, "episodes": state.episodes,
+                          "success_rate": 0.0, "fps": 0.0, "event": msg})
         t0 = time.perf_counter()
         steps0 = int(model.num_timesteps)
-        interrupted = False
+        interrupted, signal_name = False, ""
         try:
             model.learn(total_timesteps=spec.timesteps - state.timesteps, callback=cb,
                         reset_num_timesteps=not resume, tb_log_name="run", progress_bar=False)
-        except KeyboardInterrupt:
-            interrupted = True
+        except KeyboardInterrupt as exc:
+            interrupted, signal_name = True, ("SIGTERM" if isinstance(exc, Terminated) else "SIGINT")
+        if old_term is not None:  # a second SIGTERM must not cut the final save short
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)
         state.timesteps = int(model.num_timesteps)
         elapsed = time.perf_counter() - t0
         cb.t_start = time.perf_counter()  # wall time is now in `elapsed`
         state.wall_s += elapsed
         stopped = stop is not None and stop.is_set()
         state.done = not interrupted and not stopped and state.timesteps >= spec.timesteps
-        ck = out / "checkpoint"
-        ck.mkdir(exist_ok=True)
-        atomic_save_model(model, ck / "model.zip")
-        _save_reward_stats(vec, ck / "reward_stats.pkl")
-        write_state(out, state)
+        write_checkpoint(model, vec, out, state)
         last = spec.stages[state.stage_index]
         cb.save_policy_snapshot(out / f"after_{last}", last)
         meta_final = {**meta, "stage": last, "timesteps": state.timesteps, "wall_s": state.wall_s,
@@ -640,12 +870,16 @@ def train(spec: TrainSpec, resume: bool = False, progress: Optional[Callable[[di
         cb._csv_file.close()
         summary = {
             "out": str(out), "algo": spec.algo, "preset": spec.preset, "network": pcfg.network,
-            "timesteps": state.timesteps, "total": spec.timesteps, "episodes": state.episodes,
+            "timesteps": state.timesteps, "total": cb.total, "requested": spec.timesteps, "episodes": state.episodes,
             "stage": last, "promotions": state.promotions, "wall_s": state.wall_s,
             "fps": (state.timesteps - steps0) / max(elapsed, 1e-9),
             "done": state.done, "interrupted": interrupted, "stopped": stopped,
             "success_rate_window": cb.success_rate(),
         }
+        if interrupted:
+            summary["signal"] = signal_name
+        if resume:
+            summary["resumed_from"] = {"checkpoint": ckpt.name, "timesteps": steps0, "skipped": skipped}
         if bc is not None:
             summary["behaviour_cloning"] = meta["behaviour_cloning"]
         atomic_write_text(out / "train.json", json.dumps(summary, indent=2) + "\n")
@@ -654,6 +888,8 @@ def train(spec: TrainSpec, resume: bool = False, progress: Optional[Callable[[di
         return summary
     finally:
         close_vec_env(vec, force=interrupted if "interrupted" in locals() else True)
+        if old_term is not None:
+            signal.signal(signal.SIGTERM, old_term)
 
 
 def training_throughput(stage: str = "scene2", mode: str = "physics", timesteps: int = 8192, preset_name: str = "fast",
@@ -668,7 +904,7 @@ def training_throughput(stage: str = "scene2", mode: str = "physics", timesteps:
     with tempfile.TemporaryDirectory(prefix="lunar-bench-") as tmp:
         spec = TrainSpec(stages=[stage], timesteps=int(timesteps), preset=preset_name, seed=seed, mode=mode, small=small,
                          out=str(Path(tmp) / "run"), hyper=dict(hyper or {}), init=init,
-                         checkpoint_every=10**9, command="lunar-demo bench --train")
+                         checkpoint_every=10**9, checkpoint_every_s=86_400.0, command="lunar-demo bench --train")
         s = train(spec)
     pcfg = preset(spec.algo, preset_name, **spec.hyper)
     return {"stage": stage, "mode": mode, "preset": preset_name, "hyper": dict(hyper or {}), "init": init,
@@ -686,7 +922,7 @@ def close_vec_env(vec, force: bool = False) -> None:
     procs = getattr(inner, "processes", None)
     if force and procs:
         for proc in procs:
-            proc.terminate()
+            proc.kill()  # the workers ignore SIGTERM (see _env_factory)
         for proc in procs:
             proc.join(timeout=5)
         inner.closed = True
@@ -695,4 +931,4 @@ def close_vec_env(vec, force: bool = False) -> None:
         vec.close()
     except (EOFError, BrokenPipeError, ConnectionResetError, OSError):
         for proc in procs or []:
-            proc.terminate()
+            proc.kill()

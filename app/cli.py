@@ -93,11 +93,22 @@ def parse_settings(items: list[str]) -> dict[str, Any]:
         parts = key.strip().split(".")
         for part in parts[:-1]:
             node = node.setdefault(part, {})
-        node[parts[-1]] = yaml.safe_load(value)
-    if out:  # unknown keys fail now, with the valid ones listed
+        parsed = yaml.safe_load(value)
+        if isinstance(parsed, str):  # YAML 1.1 reads "1e9" as a string; a number setting means a number
+            from lunar_env.settings import BY_NAME
+
+            kind = getattr(BY_NAME.get(key.strip()), "type", None)
+            try:
+                parsed = float(parsed) if kind is float else int(parsed) if kind is int else parsed
+            except ValueError:
+                pass
+        node[parts[-1]] = parsed
+    if out:  # unknown keys and values outside the settings table's ranges fail now
         from lunar_env.config import EnvConfig, merge_overrides
+        from lunar_env.settings import check_overrides
 
         merge_overrides(EnvConfig(), out)
+        check_overrides(out)
     return out
 
 
@@ -130,12 +141,42 @@ def parse_hyper(algo: str, preset_name: str, items: list[str]) -> dict[str, Any]
         except ValueError:
             raise UserError(f"--hp {key}={text}: expected {type(default).__name__} (the preset has {default!r})") from None
         out[key] = value
+    from lunar_env.settings import check_hyper
+
+    check_hyper(algo, out)  # the settings table's ranges
     return out
 
 
 def _check_mode(mode: str) -> None:
     if mode not in ("kinematic", "physics"):
         raise UserError(f"unknown mode '{mode}'; use kinematic or physics")
+
+
+def check_output_file(path: Path, what: str = "--out") -> None:
+    """An output file that cannot be written fails now, before any long work, with what to do.
+
+    The nearest existing folder above it must be a folder we can create files in, and
+    the path itself, if it exists, a regular file.
+    """
+    import os
+    import tempfile
+
+    path = Path(path)
+    if path.exists() and not path.is_file():
+        kind = "a folder" if path.is_dir() else "not a regular file"
+        raise UserError(f"{what} {path} is {kind}; give the path of a file to write, e.g. {what} preview.png")
+    parent = path.parent
+    while not parent.exists() and parent.parent != parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise UserError(f"{what} {path}: {parent} is not a folder, so nothing can be written below it; choose another path")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".lunar-probe-", dir=parent)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise UserError(f"{what} {path}: cannot write in {parent} ({type(exc).__name__}: {exc.strerror or exc}); "
+                        "choose a folder you can write to") from None
 
 
 def _log(msg: str) -> None:
@@ -180,6 +221,8 @@ def terrain(
     from lunar_env.preview import render_preview
     from lunar_env.scene import build_heightmap
 
+    if out is not None:
+        check_output_file(out)
     t0 = time.perf_counter()
     if dem is not None:
         from lunar_env.dem import read_dem
@@ -192,7 +235,11 @@ def terrain(
     stats["generation_s"] = time.perf_counter() - t0
     stats["source"] = str(dem) if dem is not None else stage
     if out is not None:
-        stats["preview"] = str(render_preview(hm, out, colour=colour))
+        try:
+            stats["preview"] = str(render_preview(hm, out, colour=colour))
+        except OSError as exc:  # e.g. the disk filled up (/dev/full) after the check
+            raise UserError(f"--out {out}: writing the preview failed ({type(exc).__name__}: "
+                            f"{exc.strerror or exc}); choose another path") from None
     _emit(stats, as_json, _format_stats(stats))
 
 
@@ -282,6 +329,7 @@ def train(
     window: int = typer.Option(50, min=1, help="Episodes in the promotion window."),
     new_map_every: int = typer.Option(10, min=0, help="Fresh procedural map every N resets (0 = one map per env)."),
     checkpoint_every: int = typer.Option(20_000, min=1, help="Checkpoint interval [steps]."),
+    checkpoint_every_s: float = typer.Option(300.0, help="Also checkpoint after this much wall time [s] (a kill -9 loses at most this)."),
     init: Optional[Path] = typer.Option(None, help="Start from this saved agent's weights (fine-tune)."),
     bc_episodes: int = typer.Option(0, min=0, help="PPO: first clone the --bc-expert from this many demonstrations (per DAgger round) on the first stage (0 = off; beyond the paper)."),
     bc_noise: float = typer.Option(0.2, min=0.0, max=0.99, help="Chance a demonstration step drives a random action (DART), so the data shows recoveries."),
@@ -294,7 +342,7 @@ def train(
     hp: list[str] = typer.Option([], "--hp", help="Preset hyperparameter override, e.g. --hp ent_coef=0.05 (repeatable)."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
 ) -> None:
-    """Train PPO or DQN through curriculum stages; checkpoints, TensorBoard, Ctrl-C saves."""
+    """Train PPO or DQN through curriculum stages; checkpoints, TensorBoard, Ctrl-C and SIGTERM save."""
     from agents.train import TrainSpec, train as run_train
 
     if resume is not None:
@@ -310,7 +358,9 @@ def train(
             + (f" --network {network}" if network else "") + (f" --n-envs {n_envs}" if n_envs else "")
             + f" --seed {seed} --out {out} --mode {mode}" + (" --small" if small else "")
             + f" --promote-at {promote_at} --window {window} --new-map-every {new_map_every}"
-            + f" --checkpoint-every {checkpoint_every}" + "".join(f" --set {s}" for s in set_)
+            + f" --checkpoint-every {checkpoint_every}"
+            + (f" --checkpoint-every-s {checkpoint_every_s:g}" if checkpoint_every_s != 300.0 else "")
+            + "".join(f" --set {s}" for s in set_)
             + "".join(f" --hp {h}" for h in hp)
             + (f" --init {init}" if init else "")
             + (f" --bc-episodes {bc_episodes} --bc-noise {bc_noise} --bc-epochs {bc_epochs} --bc-expert {bc_expert}"
@@ -320,12 +370,16 @@ def train(
         spec = TrainSpec(
             algo=algo, stages=_split(stages), timesteps=timesteps, preset=preset, network=network, n_envs=n_envs,
             seed=seed, out=str(out), mode=mode, small=small, promote_at=promote_at, window=window,
-            new_map_every=new_map_every, checkpoint_every=checkpoint_every, command=command,
+            new_map_every=new_map_every, checkpoint_every=checkpoint_every, checkpoint_every_s=checkpoint_every_s,
+            command=command,
             overrides=parse_settings(set_), init=str(init) if init else "", torch_threads=torch_threads,
             hyper=parse_hyper(algo, preset, hp), bc_episodes=bc_episodes, bc_noise=bc_noise, bc_epochs=bc_epochs,
             bc_expert=bc_expert, dagger_iters=dagger_iters,
             max_buffer_gb=max_buffer_gb,
         )
+    from agents.train import check_run
+
+    check_run(spec, resume=resume is not None)  # a bad folder, range or checkpoint fails before the bar shows
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
     from rich.console import Console
 
@@ -346,19 +400,26 @@ def train(
             bar.update(task, completed=d["timesteps"], total=d["total"], stage=d["stage"],
                        succ=f"{100 * d['success_rate']:.0f}%", fps=f"{d['fps']:.0f}", eps=d["episodes"])
             if "event" in d:
-                console.log(d["event"])
+                if console.is_terminal:
+                    console.log(d["event"])
+                else:  # logs: one unwrapped line per event
+                    _log(f"train: {d['event']}")
 
         try:
             summary = run_train(spec, resume=resume is not None, progress=on_progress)
         except KeyboardInterrupt as exc:
+            from agents.train import Terminated
+
             s = exc.args[0] if exc.args and isinstance(exc.args[0], dict) else {"out": spec.out}
+            term = isinstance(exc, Terminated) or s.get("signal") == "SIGTERM"
+            how = "terminated (SIGTERM)" if term else "interrupted"
             if "timesteps" not in s:  # before learning began (e.g. while cloning A*): no checkpoint yet
-                _log(f"interrupted before training began: {s['out']} holds no checkpoint to resume; "
+                _log(f"{how} before training began: {s['out']} holds no checkpoint to resume; "
                      "remove it and start the run again")
             else:
-                _log(f"interrupted: saved {s['timesteps']} steps to {s['out']}; "
+                _log(f"{how}: saved {s['timesteps']} steps to {s['out']}; "
                      f"continue with `lunar-demo train --resume {s['out']}`")
-            raise SystemExit(130)
+            raise SystemExit(143 if term else 130)
     bc = summary.get("behaviour_cloning")
     cloned = (f"cloned {bc.get('config', {}).get('expert', 'astar')} from {bc['episodes']} demonstrations ({bc['samples']} steps, final accuracy "
               f"{100 * bc['final']['accuracy']:.1f}%) in {bc['wall_s']:.0f} s; " if bc else "")

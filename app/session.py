@@ -35,25 +35,17 @@ import numpy as np
 
 from curricula import TRAIN_STAGES
 from lunar_env.config import ConfigError, EnvConfig, merge_overrides, validate
+from lunar_env.settings import BROWSER as BROWSER_SETTINGS
 
 log = logging.getLogger("lunar_demo.serve")
 
-#: Settings the browser may change: name → (config path, type, min, max). Numbers outside
-#: the range are refused with a message (the sliders cannot produce them; a crafted message can).
+#: Settings the browser may change: name → (config path, type, min, max), a view of the one
+#: table in :mod:`lunar_env.settings` (its ``BROWSER`` env settings). Numbers outside the
+#: range are refused with a message (the sliders cannot produce them; a crafted message can).
 SETTINGS: dict[str, tuple[tuple[str, ...], type, Optional[float], Optional[float]]] = {
-    "alpha_s": (("reward", "alpha_s"), float, 0.0, 10.0),
-    "slip_a": (("reward", "slip_a"), float, 0.0, 1.0),
-    "slip_b": (("reward", "slip_b"), float, -1.0, 1.0),
-    "slip_c": (("reward", "slip_c"), float, 0.0, 20.0),
-    "slip_d": (("reward", "slip_d"), float, -1.0, 1.0),
-    "theta_max": (("reward", "theta_max"), float, 1.0, 90.0),
-    "phi_max": (("reward", "phi_max"), float, 1.0, 90.0),
-    "d_goal": (("reward", "d_goal"), float, 0.1, 20.0),
-    "d_min": (("reward", "d_min"), float, 0.0, 5.0),
-    "slip_source": (("reward", "slip_source"), str, None, None),
-    "mode": (("mode",), str, None, None),
+    s.key: (s.path, s.type, s.lo, s.hi) for s in BROWSER_SETTINGS if s.path[0] != "train"
 }
-CHOICES = {"slip_source": ("model", "measured"), "mode": ("physics", "kinematic")}
+CHOICES = {s.key: s.choices for s in BROWSER_SETTINGS if s.choices}
 
 #: Agent labels for the built-in agents (the browser's agent picker).
 ASTAR, RANDOM, TELEOP = "A* (planner)", "random", "keyboard / teleop"

@@ -12,7 +12,12 @@ with ``snapshot_every`` set, so ``<run>/live/`` always holds the latest policy f
 playback to hot-load. Progress comes back through a queue; Stop sets an event the
 trainer's callback checks every env step (the run saves and exits at the next step,
 after the current gradient update), and the child is terminated if it has not exited
-``stop_grace_s`` later.
+``stop_grace_s`` later (SIGTERM: the run saves a checkpoint then, too).
+
+A child killed outright (kill -9, out of memory) leaves a run folder whose newest
+intact checkpoint (written whole, then renamed into place: ``agents/train.py``) is at
+most ``checkpoint_every`` steps or ``checkpoint_every_s`` seconds old;
+:meth:`TrainingManager.resume` continues it in a new child.
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ import dataclasses
 import logging
 import multiprocessing as mp
 import os
+import re
 import threading
 import time
 import traceback
@@ -29,9 +35,15 @@ from typing import Any, Callable, Optional
 
 log = logging.getLogger("lunar_demo.serve")
 
-#: Budget limits the browser may ask for (a typo of 10⁹ steps should not pin a laptop for weeks).
-MAX_TIMESTEPS = 5_000_000
-MIN_TIMESTEPS = 64
+from lunar_env.settings import get as _setting
+
+#: Budget limits the browser may ask for: the settings table's (``train.timesteps``), except
+#: that a page always trains RL (0 means "clone only" on the CLI): at least one step of
+#: the page's control (64).
+MAX_TIMESTEPS = int(_setting("train.timesteps").hi)
+MIN_TIMESTEPS = int(_setting("train.timesteps").step)
+#: A run name under runs_dir (what resume accepts: no paths).
+_RUN_NAME = re.compile(r"^train-[0-9]+-(ppo|dqn)$")
 
 
 def _put(queue, msg: dict[str, Any]) -> None:
@@ -53,7 +65,9 @@ def train_worker(spec_fields: dict[str, Any], queue, stop_event) -> None:
     try:
         from agents.train import TrainSpec, train
 
-        spec = TrainSpec(**spec_fields)
+        fields = dict(spec_fields)
+        resume = bool(fields.pop("resume", False))
+        spec = TrainSpec(**fields)
         last = [0.0]
 
         def progress(d: dict[str, Any]) -> None:
@@ -62,7 +76,12 @@ def train_worker(spec_fields: dict[str, Any], queue, stop_event) -> None:
                 last[0] = now
                 _put(queue, {"type": "progress", **{k: _plain(v) for k, v in d.items()}})
 
-        summary = train(spec, progress=progress, stop=stop_event)
+        try:
+            summary = train(spec, resume=resume, progress=progress, stop=stop_event)
+        except KeyboardInterrupt as exc:  # SIGTERM (Stop's last resort): saved, like a stop
+            if not (exc.args and isinstance(exc.args[0], dict)):
+                raise
+            summary = {**exc.args[0], "stopped": True}
         queue.put({"type": "done", "summary": {k: _plain(v) for k, v in summary.items()}})
     except BaseException as exc:  # noqa: BLE001 - everything goes back to the server as a message
         queue.put({
@@ -196,25 +215,57 @@ class TrainingManager:
             )
             spec = dict(fields, out=str(out), snapshot_every=snapshot_every, command=command,
                         checkpoint_every=max(1000, total // 5))
-            self._queue = self.ctx.Queue(maxsize=1000)
-            self._stop_event = self.ctx.Event()
-            self._proc = self.ctx.Process(target=self.worker, args=(spec, self._queue, self._stop_event),
-                                          name=f"lunar-demo-{run}", daemon=False)  # its SubprocVecEnv has children
-            self.status = TrainingStatus(
-                state="starting", run=run, algo=fields["algo"], preset=fields["preset"],
-                stages=tuple(fields["stages"]), total=total, started_at=time.time(),
-                message=f"starting {fields['algo']} ({fields['preset']}) for {total:,} steps on {stages}…",
-                # The curve starts at the origin: a run shorter than one progress report
-                # would otherwise have a single point, and a single point draws no line.
-                history=[(0.0, 0, 0.0, None)],
-            )
-            self.runs_dir.mkdir(parents=True, exist_ok=True)
-            self._proc.start()
-            log.info("training %s started (pid %s): %s", run, self._proc.pid, command)
-            self._watcher = threading.Thread(target=self._watch, name=f"watch-{run}", daemon=True)
-            self._watcher.start()
+            self._start_process(run, spec, fields, command,
+                                f"starting {fields['algo']} ({fields['preset']}) for {total:,} steps on {stages}…")
         self._changed()
         return run
+
+    def resume(self, run: str) -> str:
+        """Continue a run of this server whose training process died (kill -9, a crash) or
+        was stopped, from its newest intact checkpoint; returns the run's name.
+
+        Raises:
+            ValueError: another run is active, ``run`` is not one of this server's runs,
+                or it holds nothing to resume.
+        """
+        import yaml
+
+        run = str(run)
+        out = self.runs_dir / run
+        if not _RUN_NAME.match(run) or not (out / "config.yaml").is_file():
+            raise ValueError(f"no training run {run!r} to resume in {self.runs_dir}")
+        old = yaml.safe_load((out / "config.yaml").read_text())["spec"]
+        fields = dict(algo=old["algo"], preset=old["preset"], timesteps=int(old["timesteps"]),
+                      stages=list(old["stages"]), mode=old["mode"], small=bool(old["small"]))
+        with self._lock:
+            if self.status.active:
+                raise ValueError(f"training run {self.status.run} is still {self.status.state}; stop it first")
+            spec = {"out": str(out), "resume": True, "command": old.get("command", "")}
+            self._start_process(run, spec, fields, spec["command"], f"resuming {run} from its last checkpoint…")
+        self._changed()
+        return run
+
+    def _start_process(self, run: str, spec: dict[str, Any], fields: dict[str, Any], command: str,
+                       message: str) -> None:
+        """Start the child for ``spec`` and its watcher (the lock is held)."""
+        total = fields["timesteps"]
+        self._queue = self.ctx.Queue(maxsize=1000)
+        self._stop_event = self.ctx.Event()
+        self._proc = self.ctx.Process(target=self.worker, args=(spec, self._queue, self._stop_event),
+                                      name=f"lunar-demo-{run}", daemon=False)  # its SubprocVecEnv has children
+        self.status = TrainingStatus(
+            state="starting", run=run, algo=fields["algo"], preset=fields["preset"],
+            stages=tuple(fields["stages"]), total=total, started_at=time.time(),
+            message=message,
+            # The curve starts at the origin: a run shorter than one progress report
+            # would otherwise have a single point, and a single point draws no line.
+            history=[(0.0, 0, 0.0, None)],
+        )
+        self.runs_dir.mkdir(parents=True, exist_ok=True)
+        self._proc.start()
+        log.info("training %s started (pid %s): %s", run, self._proc.pid, command)
+        self._watcher = threading.Thread(target=self._watch, name=f"watch-{run}", daemon=True)
+        self._watcher.start()
 
     def stop(self) -> str:
         """Ask the run to stop (it saves and exits after the current update); returns a message."""
@@ -317,6 +368,7 @@ class TrainingManager:
             elif kind == "done":
                 s = msg.get("summary", {})
                 st.timesteps = int(s.get("timesteps", st.timesteps))
+                st.total = int(s.get("total", st.total))  # the budget rounded to whole rollouts
                 st.history.append((time.time() - st.started_at, st.timesteps, st.success_rate, st.loss))
                 st.state = "stopped" if s.get("stopped") else "done"
                 st.message = (f"{'stopped' if s.get('stopped') else 'finished'} after {st.timesteps:,} steps "

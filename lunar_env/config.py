@@ -290,8 +290,12 @@ def validate(cfg: EnvConfig) -> EnvConfig:
     """Check cross-field constraints of a resolved stage; returns ``cfg``.
 
     Raises:
-        ConfigError: naming the setting and the fix.
+        ConfigError: naming the setting and the fix; every setting of the table in
+            :mod:`lunar_env.settings` must lie in its range.
     """
+    from .settings import check_config
+
+    check_config(cfg)
     t = cfg.terrain
     if t.source not in ("procedural", "dem"):
         raise ConfigError(f"terrain.source must be 'procedural' or 'dem', got {t.source!r}")
