@@ -709,13 +709,13 @@ def plan(
 class AStarAgent:
     """A* planning plus a pure-pursuit follower that speaks the env's Table-1 actions.
 
-    Use like an SB3 model in the evaluator::
+    An :class:`agents.agent.Agent`::
 
         agent = AStarAgent()
         obs, info = env.reset(seed=s)
-        agent.reset(env)
+        agent.reset(env, s)
         while not done:
-            obs, r, term, trunc, info = env.step(agent.predict(obs, env))
+            obs, r, term, trunc, info = env.step(agent.act(obs, env))
 
     Steering, each step:
 
@@ -738,7 +738,7 @@ class AStarAgent:
     the episode (a failure, usually) rather than crashing.
 
     Attributes:
-        name: "astar".
+        name: its label in tables ("astar"; the safe variant is "astar-safe").
         path: the current :class:`PlannedPath` (None before ``reset`` or when planning failed).
         path_xy: its (N, 2) waypoints, for drawing.
         replans: how many times this episode the path was replanned.
@@ -756,6 +756,7 @@ class AStarAgent:
         open_clearance_m: float = 2.0,
         replan_m: float = 2.0,
         fallback: bool = True,
+        name: str = "astar",
     ) -> None:
         if not lookahead_m > 0:
             raise ValueError(f"lookahead_m must be positive, got {lookahead_m}")
@@ -766,6 +767,7 @@ class AStarAgent:
         self.open_clearance_m = float(open_clearance_m)
         self.replan_m = float(replan_m)
         self.fallback = bool(fallback)
+        self.name = name
         self.plan_error: Optional[str] = None
         self.path: Optional[PlannedPath] = None
         self.path_xy: np.ndarray = np.zeros((0, 2))
@@ -775,7 +777,7 @@ class AStarAgent:
         self._next = 1  # index of the waypoint the rover is heading for
         self._wp_ij = np.zeros((0, 2), np.int64)  # planning cells of the waypoints
         self._anchor = np.zeros(2)  # [m] where the rover last had waypoint _next in sight
-        self._steps = 0  # predict() calls this episode
+        self._steps = 0  # act() calls this episode
         self._replan_at = -(10**9)  # step of the last replanning attempt
         # The 1 m/s Table-1 actions as (k, κ = ω / v): pure pursuit's choices.
         self._fast = tuple((k, w / v) for k, (v, w) in enumerate(ACTIONS) if v == 1.0)
@@ -783,8 +785,10 @@ class AStarAgent:
         self._hard = {(v < 1.0, w > 0): k for k, (v, w) in enumerate(ACTIONS) if abs(w) == 1.0}
 
     # ------------------------------------------------------------------ planning
-    def reset(self, env: Any) -> Optional[PlannedPath]:
+    def reset(self, env: Any, seed: Optional[int] = None) -> Optional[PlannedPath]:
         """Plan on ``env.hm`` from the rover's position to ``env.goal`` (call after env.reset).
+
+        ``seed`` is unused: the plan is deterministic.
 
         Returns:
             The planned :class:`PlannedPath`, or None when planning failed and ``fallback`` is
@@ -856,7 +860,7 @@ class AStarAgent:
                 return k
         return -1
 
-    def predict(self, obs: Any = None, env: Any = None) -> int:
+    def act(self, obs: Any = None, env: Any = None) -> int:
         """The Table-1 action (an int in [0, 9]) that tracks the path from the rover's state.
 
         Args:
@@ -867,7 +871,7 @@ class AStarAgent:
         """
         env = getattr(env, "unwrapped", env) if env is not None else self._env
         if env is None:
-            raise RuntimeError("pass the env to predict(obs, env), or call AStarAgent.reset(env) first")
+            raise RuntimeError("pass the env to act(obs, env), or call AStarAgent.reset(env) first")
         if env is not self._env or self._grid is None or (env.step_count == 0 and self._steps > 0):
             self.reset(env)
         self._steps += 1

@@ -40,7 +40,7 @@ PAPER_TABLE5 = {  # Table 5: test scenes, 10 start/goal pairs each, > 500 m apar
 
 
 class RandomAgent:
-    """Uniformly random actions (a floor for every metric)."""
+    """Uniformly random actions (a floor for every metric); an :class:`agents.agent.Agent`."""
 
     name = "random"
 
@@ -53,36 +53,6 @@ class RandomAgent:
 
     def act(self, obs, env=None) -> int:
         return int(self.rng.integers(10))
-
-
-class AStarFollower:
-    """Adapter: the A* planner + path follower with the agent interface.
-
-    Args:
-        cfg: the traversability map it plans on; :data:`agents.astar.PAPER_ASTAR` (the
-            ``astar`` agent, the default) or :data:`agents.astar.SAFE_ASTAR` (``astar-safe``).
-        name: its label in tables ("astar" by default; the viewer draws the planned path
-            of an agent called "astar").
-        **kwargs: follower settings, see :class:`agents.astar.AStarAgent`.
-    """
-
-    name = "astar"
-
-    def __init__(self, cfg=None, name: str = "astar", **kwargs: Any) -> None:
-        from .astar import PAPER_ASTAR, AStarAgent
-
-        self.inner = AStarAgent(cfg=PAPER_ASTAR if cfg is None else cfg, **kwargs)
-        self.name = name
-
-    def reset(self, env, seed: int | None = None) -> None:
-        self.inner.reset(env)
-
-    def act(self, obs, env) -> int:
-        return int(self.inner.predict(obs, env))
-
-    @property
-    def path_xy(self):
-        return getattr(self.inner, "path_xy", None)
 
 
 #: Agents built in, by spec, with what they are (error messages and ``--help`` list them).
@@ -139,12 +109,10 @@ def _make_agent(spec: str, env, seed: int = 0, greedy: bool | None = None):
         from .probes import FlatDepthAgent
 
         return FlatDepthAgent(make_agent(spec[len("flatdepth+"):], env, seed, greedy=greedy))
-    if spec == "astar":
-        return AStarFollower()
-    if spec == "astar-safe":
-        from .astar import SAFE_ASTAR
+    if spec in ("astar", "astar-safe"):
+        from .astar import PAPER_ASTAR, SAFE_ASTAR, AStarAgent
 
-        return AStarFollower(cfg=SAFE_ASTAR, name="astar-safe")
+        return AStarAgent(cfg=SAFE_ASTAR if spec == "astar-safe" else PAPER_ASTAR, name=spec)
     if spec == "random":
         return RandomAgent(seed)
     if spec == "straight":

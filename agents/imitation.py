@@ -70,31 +70,21 @@ def _check(cfg: CloneConfig) -> None:
         raise CloneError(f"cloning needs epochs ≥ 1, batch_size ≥ 1 and lr > 0, got {asdict(cfg)}")
 
 
-class _LocalExpert:
-    """The local planner as a labeller: it never fails to plan."""
-
-    plan_error = None
-
-    def __init__(self) -> None:
-        from .baselines import LocalPlannerAgent
-
-        self.inner = LocalPlannerAgent()
-
-    def reset(self, env) -> None:
-        self.inner.reset(env, None)
-
-    def predict(self, obs, env) -> int:
-        return int(self.inner.act(obs, env))
-
-
 def _astar_expert():
     from .astar import AStarAgent
 
     return AStarAgent()
 
 
-#: Expert name → factory of an object with ``reset(env)``, ``predict(obs, env)`` and ``plan_error``.
-EXPERTS: dict[str, Callable[[], Any]] = {"astar": _astar_expert, "local": _LocalExpert}
+def _local_expert():
+    from .baselines import LocalPlannerAgent
+
+    return LocalPlannerAgent()
+
+
+#: Expert name → factory of an :class:`agents.agent.Agent`; one that may fail to plan
+#: says why in ``plan_error`` (the local planner never fails).
+EXPERTS: dict[str, Callable[[], Any]] = {"astar": _astar_expert, "local": _local_expert}
 
 
 def collect_demonstrations(env, cfg: CloneConfig, seed: int, first: int = 0, count: Optional[int] = None,
@@ -126,17 +116,17 @@ def collect_demonstrations(env, cfg: CloneConfig, seed: int, first: int = 0, cou
         rng = np.random.default_rng([seed, k])
         opts = {"map_seed": DEMO_MAP_SEED_BASE + seed + k // max(1, cfg.episodes_per_map)} if procedural else {}
         obs, info = env.reset(seed=seed + k, options=opts)
-        expert.reset(env)
+        expert.reset(env, seed + k)
         if learner is not None:
             learner.reset(env, seed + k)
-        if expert.plan_error is not None:
+        if getattr(expert, "plan_error", None) is not None:
             dropped += 1
             continue
         ep_obs: dict[str, list[np.ndarray]] = {key: [] for key in keys}
         ep_act: list[int] = []
         ep_rew: list[float] = []
         while True:
-            label = int(expert.predict(obs, env))
+            label = int(expert.act(obs, env))
             for key in keys:
                 ep_obs[key].append(obs[key])
             ep_act.append(label)

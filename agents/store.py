@@ -4,6 +4,10 @@ A saved agent is a folder with ``agent.json`` (algorithm, network, preset, the
 observation and action spaces it was trained for, how it was made) and
 ``policy.pt`` (the policy's ``state_dict``). Every write is atomic: a temporary file
 in the same folder, then ``os.replace``.
+
+Listing and reading agents is torch-free (the lab lists them before its first view;
+torch costs seconds to import); torch and SB3 are imported by the functions that save
+or load weights.
 """
 
 from __future__ import annotations
@@ -19,9 +23,6 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-import torch as th
-
-from .algos import PRESETS, make_model
 
 
 class AgentError(ValueError):
@@ -101,6 +102,8 @@ class _SpacesEnv(gym.Env):
 
 def save_policy(model, folder: Path, algo: str, preset_cfg, meta: dict[str, Any]) -> Path:
     """Write ``policy.pt`` + ``agent.json`` into ``folder`` (weights only: a few MB)."""
+    import torch as th
+
     folder = Path(folder)
     buf = io.BytesIO()
     # DQN's target network is a lagging copy of its Q-network, needed only to train.
@@ -129,7 +132,7 @@ def _json_default(o: Any) -> Any:
 
 
 class PolicyAgent:
-    """A trained PPO/DQN policy acting in an env.
+    """A trained PPO/DQN policy acting in an env (an :class:`agents.agent.Agent`).
 
     PPO samples its softmax action distribution (the paper's Figure 5 output), DQN takes
     the arg-max Q (its ε-greedy exploration off); ``greedy=True`` makes PPO take the
@@ -149,6 +152,8 @@ class PolicyAgent:
     def reset(self, env, seed: int | None = None) -> None:
         """Called at each episode start; seeds the action sampling."""
         if seed is not None:
+            import torch as th  # already loaded with the model
+
             th.manual_seed(int(seed))
 
     def act(self, obs, env=None) -> int:
@@ -174,6 +179,10 @@ def load_policy(folder: Path, observation_space: gym.Space, action_space: gym.Sp
     Raises:
         AgentError: missing/corrupt files, or spaces that differ from the agent's (both named).
     """
+    import torch as th
+
+    from .algos import PRESETS, make_model
+
     folder = Path(folder)
     info = read_agent_info(folder)
     want_obs, want_act = describe_space(observation_space), describe_space(action_space)
@@ -207,7 +216,7 @@ def load_policy(folder: Path, observation_space: gym.Space, action_space: gym.Sp
 
 
 def list_agents(*roots: Path) -> dict[str, Path]:
-    """Saved agents under these folders (name → folder), for the viewer and CLI."""
+    """Saved agents under these folders (name → folder), for the viewer and CLI (no torch import)."""
     found: dict[str, Path] = {}
     for root in roots:
         root = Path(root)

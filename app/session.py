@@ -490,10 +490,11 @@ class LabSession:
         return "" if quiet else self.say(f"agent {label}: loading, drives from its next step")
 
     def _build_agent(self, kind: str, folder: Optional[Path]):
-        from agents.evaluate import AStarFollower, RandomAgent
+        from agents.astar import PAPER_ASTAR, AStarAgent
+        from agents.evaluate import RandomAgent
 
         if kind == "astar":
-            return AStarFollower()
+            return AStarAgent(cfg=PAPER_ASTAR)
         if kind == "random":
             return RandomAgent(self.seed)
         if kind == "teleop":
@@ -667,7 +668,8 @@ class LabSession:
         return None, None
 
     def _run_compare(self, task: dict[str, Any]) -> None:
-        from agents.evaluate import PAPER_TABLE5, AStarFollower, run_episode
+        from agents.astar import PAPER_ASTAR, AStarAgent
+        from agents.evaluate import PAPER_TABLE5, run_episode
         from agents.metrics import aggregate
         from agents.store import load_policy
         from lunar_env.env import LunarRoverEnv
@@ -680,7 +682,7 @@ class LabSession:
             env = LunarRoverEnv(config=task["cfg"], heightmap=task["hm"])
             for key, algo in (("ppo", "ppo"), ("dqn", "dqn"), ("astar", None)):
                 if algo is None:
-                    agent, label = AStarFollower(), ASTAR
+                    agent, label = AStarAgent(cfg=PAPER_ASTAR), ASTAR
                 else:
                     label, folder = self._pick_policy(algo)
                     if folder is None:

@@ -292,7 +292,7 @@ def run_episode(env: LunarRoverEnv, agent: AStarAgent, seed: int) -> dict:
     agent.reset(env)
     done = False
     while not done:
-        a = agent.predict(obs, env)
+        a = agent.act(obs, env)
         assert a in range(len(ACTIONS))
         obs, _, term, trunc, info = env.step(a)
         done = term or trunc
@@ -324,7 +324,7 @@ def test_follower_goes_through_the_gap_and_falls_back_when_no_path():
     done, info = False, {}
     ys = []
     while not done:
-        obs, _, term, trunc, info = env.step(agent.predict(obs, env))
+        obs, _, term, trunc, info = env.step(agent.act(obs, env))
         done = term or trunc
         if abs(info["position"][0] - 5.5) < 0.5:
             ys.append(info["position"][1])
@@ -334,7 +334,7 @@ def test_follower_goes_through_the_gap_and_falls_back_when_no_path():
     env = make_env(gap_wall_map(gap=False))
     obs, _ = env.reset(seed=0, options={"start": (-10.0, 0.0, 0.0), "goal": (12.0, 0.0)})
     assert agent.reset(env) is None and "no connected path" in agent.plan_error
-    assert agent.predict(obs, env) in range(len(ACTIONS))  # heads for the goal anyway
+    assert agent.act(obs, env) in range(len(ACTIONS))  # heads for the goal anyway
     with pytest.raises(PlanningError):
         AStarAgent(fallback=False).reset(env)
 
@@ -344,9 +344,9 @@ def test_predict_replans_for_a_new_episode_without_reset():
     agent = AStarAgent()
     obs, _ = env.reset(seed=0, options={"start": (0.0, 0.0, 0.0), "goal": (10.0, 0.0)})
     agent.reset(env)
-    env.step(agent.predict(obs, env))
+    env.step(agent.act(obs, env))
     obs, _ = env.reset(seed=1, options={"start": (0.0, 0.0, 0.0), "goal": (0.0, 12.0)})
-    assert agent.predict(obs, env) == 0  # goal to the left: hardest left turn at 1 m/s
+    assert agent.act(obs, env) == 0  # goal to the left: hardest left turn at 1 m/s
     assert np.allclose(agent.path_xy[-1], (0.0, 12.0))
 
 

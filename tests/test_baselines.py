@@ -7,7 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from agents.astar import PAPER_ASTAR, SAFE_ASTAR, TraversabilityConfig, plan
+from agents.agent import Agent
+from agents.astar import PAPER_ASTAR, SAFE_ASTAR, AStarAgent, TraversabilityConfig, plan
 from agents.baselines import (
     LocalPlannerAgent,
     LocalPlannerConfig,
@@ -16,7 +17,7 @@ from agents.baselines import (
     local_decision,
     steer_action,
 )
-from agents.evaluate import AStarFollower, evaluate, make_agent
+from agents.evaluate import RandomAgent, evaluate, make_agent
 from lunar_env.config import RewardConfig
 from lunar_env.env import ACTIONS, LunarRoverEnv
 from lunar_env.procedural import crater_profile
@@ -166,11 +167,14 @@ def test_both_astars_drive_their_plans_over_and_round_the_mound():
 def test_make_agent_resolves_every_built_in(flat_map):
     env = make_env(flat_map)
     a, s = make_agent("astar", env), make_agent("astar-safe", env)
-    assert isinstance(a, AStarFollower) and a.name == "astar" and a.inner.cfg == PAPER_ASTAR
-    assert isinstance(s, AStarFollower) and s.name == "astar-safe" and s.inner.cfg == SAFE_ASTAR
-    assert AStarFollower().name == "astar"  # the viewer's A*: the paper's, drawn as "astar"
+    assert isinstance(a, AStarAgent) and a.name == "astar" and a.cfg == PAPER_ASTAR
+    assert isinstance(s, AStarAgent) and s.name == "astar-safe" and s.cfg == SAFE_ASTAR
     assert isinstance(make_agent("straight", env), StraightAgent)
     assert isinstance(make_agent("local", env), LocalPlannerAgent)
+    # one interface: every built-in is an Agent (reset(env, seed), act(obs, env), name)
+    for spec in ("astar", "astar-safe", "straight", "local", "random"):
+        assert isinstance(make_agent(spec, env), Agent), spec
+    assert isinstance(RandomAgent(0), Agent)
     with pytest.raises(ValueError, match="astar-safe, local, straight, random"):
         make_agent("no_such_agent", env)
 
