@@ -539,6 +539,12 @@ def open_study(spec: SweepSpec):
     want = json.loads(json.dumps(fingerprint(spec), default=str))
     have = study.user_attrs.get("sweep")
     if have is None:
+        if hasattr(study, "set_metric_names"):  # the dashboard's labels for the objectives
+            import warnings
+
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # experimental in some Optuna versions
+                study.set_metric_names(["success_rate", "slip_rate_measured"][:len(_directions(spec))])
         study.set_user_attr("sweep", want)
         study.set_user_attr("command", sweep_command(spec))
         study.set_user_attr("runs_dir", str(Path(spec.runs_dir).resolve()))
@@ -928,12 +934,13 @@ def format_sweep(res: dict[str, Any]) -> str:
                      + ("" if run["ran"] or run["failed"] else " (nothing left to run)"))
         for e in run["errors"][:5]:
             lines.append(f"  trial {e['number']} failed: {e['error'].splitlines()[-1] if e['error'] else ''} (log {e['log']})")
-    lines.append(f"{'#':>4} {'params':34} {'seed':>4} {'success':>8} {'slip':>7} {'slip°':>6} {'path m':>7} "
+    texts = {t["number"]: ", ".join(f"{k}={_fmt_value(v)}" for k, v in t["params"].items()) for t in res["trials"]}
+    w = min(60, max([len("params"), *map(len, texts.values())]))
+    lines.append(f"{'#':>4} {'params':{w}} {'seed':>4} {'success':>8} {'slip':>7} {'slip°':>6} {'path m':>7} "
                  f"{'pitch°':>6} {'roll°':>6} {'wall s':>7}  agent")
     front = set(res["pareto"])
     for t in res["trials"]:
-        p = ", ".join(f"{k}={_fmt_value(v)}" for k, v in t["params"].items())
-        lines.append(f"{t['number']:>4} {p:34.34} {t['seed']:>4} {f(t['success_rate'], '.0%'):>8} "
+        lines.append(f"{t['number']:>4} {texts[t['number']]:{w}.{w}} {t['seed']:>4} {f(t['success_rate'], '.0%'):>8} "
                      f"{f(t['slip_rate_measured'], '.4f'):>7} {f(t['slip_angle_measured_deg'], '.2f'):>6} "
                      f"{f(t['path_length_m'], '.1f'):>7} {f(t['max_pitch_deg'], '.1f'):>6} {f(t['max_roll_deg'], '.1f'):>6} "
                      f"{t['wall_s'] or 0:>7.1f}{' *' if t['number'] in front else '  '}{t['agent']}")
@@ -996,8 +1003,9 @@ def plot_sweep(res: dict[str, Any], folder: str | Path) -> list[Path]:
         front = sorted((t for t in trials if t["number"] in set(res["pareto"])),
                        key=lambda t: (t["slip_rate_measured"], t["success_rate"]))
         if front:
-            ax.plot([t["slip_rate_measured"] for t in front], [t["success_rate"] for t in front], "r--",
-                    drawstyle="steps-post", lw=1.2, zorder=2, label="Pareto front")
+            fx, fy = [t["slip_rate_measured"] for t in front], [t["success_rate"] for t in front]
+            ax.plot(fx, fy, "r--", drawstyle="steps-post", lw=1.2, zorder=2)
+            ax.scatter(fx, fy, s=150, facecolors="none", edgecolors="r", lw=1.5, zorder=4, label="Pareto front")
             ax.legend(fontsize=8)
     ax.set_xlabel("slip rate, measured (mean per step)")
     ax.set_ylabel("success rate")
