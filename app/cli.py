@@ -579,7 +579,7 @@ def serve(
     seed: int = typer.Option(0, help="First episode seed."),
 ) -> None:
     """The browser lab: terrain, rover, lidar, depth, live training and safety metrics. Prints the URL."""
-    from app.viewer import serve as run_serve
+    from app.serve import serve as run_serve
 
     if mode not in ("kinematic", "physics"):
         raise UserError(f"unknown mode '{mode}'; use kinematic or physics")

@@ -179,8 +179,8 @@ class TrainingManager:
         if preset not in ("fast", "paper"):
             # The child validates presets too; this only keeps the browser's choices honest.
             raise ValueError(f"unknown preset {preset!r}; use fast or paper")
-        if n_envs is not None and not 1 <= int(n_envs) <= 16:
-            raise ValueError(f"parallel envs must be between 1 and 16, got {n_envs}")
+        if n_envs is not None:
+            _setting("train.n_envs").check(n_envs, where="parallel envs")  # the table's range (SettingError)
         timesteps = int(timesteps)
         if not MIN_TIMESTEPS <= timesteps <= MAX_TIMESTEPS:
             raise ValueError(f"timesteps must be between {MIN_TIMESTEPS} and {MAX_TIMESTEPS:,}, got {timesteps:,}")

@@ -134,7 +134,7 @@ def test_a_dns_rebinding_page_only_watches_a_local_lab_and_is_told_so(local_view
         assert slider["props"]["disabled"] is True
         c.send({"type": "GuiUpdateMessage", "uuid": slider["uuid"], "updates": {"value": 1.9}})
         time.sleep(1.0)
-        session._tick()
+        session.playback.tick()
         assert session.settings()["alpha_s"] == alpha
         assert not any(v.access.is_operator(cid) for cid in v.clients)
         text = _access_md(c)

@@ -96,11 +96,11 @@ def test_snapshot_poses_rover_rays_goal_and_trail(server, session):
     assert np.allclose(pts[:, 1], snap["lidar_endpoints"], atol=1e-5)
     assert np.allclose(scene.goal.position, snap["goal"])
     # Drive 40 steps: the trail grows in one chunk, then a new episode clears it.
-    session._request_agent(ASTAR, quiet=True)
-    wait_until(lambda: session._loaded, what="A* to load")
-    session._swap_agent()
+    session.set_agent(ASTAR)
+    wait_until(lambda: not session.playback.commands.empty(), what="A* to load")
+    session.playback.apply_commands()
     for _ in range(40):
-        session._step()
+        session.playback.step()
     snap = session.env.snapshot()
     scene.update(snap, d_goal=1.0, episode=1, trail=True)
     assert len(scene._trail) == 1 and scene._trail_drawn == 40
@@ -110,7 +110,7 @@ def test_snapshot_poses_rover_rays_goal_and_trail(server, session):
     hits = np.asarray(snap["lidar_hits"])
     if hits.any() and (~hits).any():
         assert not np.array_equal(cols[hits][0], cols[~hits][0])
-    session._new_episode()
+    session.playback.new_episode()
     scene.update(session.env.snapshot(), d_goal=1.0, episode=2, trail=True)
     assert scene._trail_drawn == 0 and not scene._trail[0].visible
 
@@ -147,11 +147,11 @@ def test_a_setting_applies_at_the_next_reset_and_says_so(session):
     before = session.env.cfg.reward.alpha_s
     msg = session.configure("alpha_s", 0.0)
     assert "next reset" in msg
-    session._tick()  # the playback thread applies the queued change to the env's pending config
+    session.playback.tick()
     assert session.env.cfg.reward.alpha_s == before  # the running episode keeps its settings
     assert session.settings()["alpha_s"] == 0.0
     session.reset()
-    session._tick()
+    session.playback.tick()  # the reset hands the env the session's pending config
     assert session.env.cfg.reward.alpha_s == 0.0
     assert session.frame.reward["alpha_s"] == 0.0
 
@@ -160,7 +160,7 @@ def test_stage_switch_builds_the_new_map(session):
     hm = session.heightmap
     v = session.versions.map
     session.set_stage("scene2")
-    session._tick()
+    session.playback.tick()
     assert session.stage == "scene2" and session.heightmap is not hm and session.versions.map == v + 1
     assert session.env.cfg.name == "scene2-small"
     assert session.settings()["alpha_s"] == 1.0  # scene2's own α_s (scene1 has 0.5)
@@ -363,7 +363,7 @@ def test_training_crash_is_shown_and_a_new_run_trains(guarded_viewer, session):
     """A spec that raises inside the worker: error string in the session and the panel,
     the server still serves, then a real tiny run trains, lists its agent and saves it."""
     v = guarded_viewer
-    tr = session._ensure_trainer()
+    tr = session.jobs.ensure_trainer()
     tr.start("ppo", "fast", 256, ["no-such-stage"])
     wait_until(lambda: tr.status.state == "error", timeout=120, what="the crash report")
     assert "unknown stage 'no-such-stage'" in tr.status.error
@@ -389,7 +389,7 @@ def test_training_crash_is_shown_and_a_new_run_trains(guarded_viewer, session):
 
 @pytest.mark.slow
 def test_stop_ends_a_real_run(session):
-    tr = session._ensure_trainer()
+    tr = session.jobs.ensure_trainer()
     session.train("ppo", "fast", 200_000, n_envs=1)
     wait_until(lambda: tr.status.state == "running" and tr.status.timesteps > 0, timeout=180, what="progress")
     session.stop_training()
@@ -413,7 +413,7 @@ def test_elevation_colouring_is_a_second_mesh_shown_instead(guarded_viewer):
 @pytest.mark.skipif(not (Path(__file__).resolve().parents[2] / "shared" / "dem").is_dir(), reason="no ../shared/dem")
 def test_a_loaded_dem_is_a_stage(tmp_path):
     from app.session import DEM_STAGE
-    from app.viewer import _stage_dem
+    from app.serve import _stage_dem
     from lunar_env.dem import read_dem
 
     tif = Path(__file__).resolve().parents[2] / "shared" / "dem" / "Shoemaker_final_adj_5mpp_surf_1k.tif"
@@ -425,7 +425,7 @@ def test_a_loaded_dem_is_a_stage(tmp_path):
         assert min(s.heightmap.size_m) >= 1000.0 and s.heightmap.cell == 0.5
         assert s.env.cfg.goal_distance_m == 200.0
         assert "switching" in s.set_stage("scene1")
-        s._tick()
+        s.playback.tick()
         assert "real DEM" not in s.heightmap.provenance.describe()
     finally:
         s.close()
@@ -458,18 +458,36 @@ def test_a_foreign_web_page_is_only_a_visitor_of_a_local_lab(session):
 def test_the_lab_starts_with_an_agent_only_where_its_evaluation_succeeded(tmp_path):
     # scene1's shipped agents were evaluated at >= 99 % there; scene2's shipped PPO
     # reached 30-51 %, so a newcomer on scene2 watches A* instead.
-    from app.session import ASTAR, INITIAL_AGENT_MIN_SUCCESS, _eval_success
+    from app.catalog import ASTAR, INITIAL_AGENT_MIN_SUCCESS, eval_success
 
     s1 = LabSession(stage="scene1", small=True, mode="kinematic", runs_dir=tmp_path / "a")
     s2 = LabSession(stage="scene2", small=True, mode="kinematic", runs_dir=tmp_path / "b")
     try:
-        label = s1._initial_agent
+        label = s1.initial_agent
         assert label.startswith("shipped: ")
-        assert _eval_success(s1._agent_catalog[label][1], "scene1") >= INITIAL_AGENT_MIN_SUCCESS
+        assert eval_success(s1.catalog.folder(label), "scene1") >= INITIAL_AGENT_MIN_SUCCESS
         scene2_agents = [f for f in list_agents(shipped_agents_dir()).values()
                          if "scene2" in (json.loads((f / "agent.json").read_text()).get("stages") or [])]
-        good = {f"shipped: {f.name}" for f in scene2_agents if _eval_success(f, "scene2") >= INITIAL_AGENT_MIN_SUCCESS}
-        assert s2._initial_agent in good if good else s2._initial_agent == ASTAR
+        good = {f"shipped: {f.name}" for f in scene2_agents if eval_success(f, "scene2") >= INITIAL_AGENT_MIN_SUCCESS}
+        assert s2.initial_agent in good if good else s2.initial_agent == ASTAR
     finally:
         for s in (s1, s2):
             s.close()
+
+
+def test_controls_come_from_the_table_unclamped_and_restore_the_papers_values(guarded_viewer, session):
+    """One range everywhere (issue 13): a value the table allows is shown as it is, never clamped."""
+    from lunar_env.settings import get
+
+    assert "next reset" in session.configure("alpha_s", 3.0)
+    operator = RawClient(f"ws://127.0.0.1:{guarded_viewer.port}/?token=sesame")
+    slider = operator.gui("α_s (Eq. 3 safety weight)")
+    spec = get("reward.alpha_s")
+    assert (slider["props"]["min"], slider["props"]["max"], slider["props"]["step"]) == (spec.lo, spec.hi, spec.step)
+    assert slider["value"] == 3.0
+    operator.gui("Restore the paper's values")
+    msg = session.restore_paper()
+    assert "alpha_s = 1" in msg
+    assert session.settings()["alpha_s"] == 1.0 and session.settings()["slip_a"] == 0.07
+    assert session.restore_paper() == "the settings already are the paper's"
+    operator.close()

@@ -1,0 +1,201 @@
+"""The lab's slow work, off the playback thread: compare, save, fine-tune (train).
+
+- :meth:`Jobs.compare` drives PPO, DQN and A* from the current episode's start and goal
+  on a job thread, in its own env (the playback captures the task for it);
+- :meth:`Jobs.save_agent` copies a trained policy into ``<runs>/agents/<name>``;
+- :meth:`Jobs.train` trains beside the server in a child process
+  (:class:`app.trainer.TrainingManager`), from scratch or on from the lab's settings.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import re
+import shutil
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any, Optional
+
+from .bulletin import Bulletin
+from .catalog import ASTAR, AgentCatalog
+
+log = logging.getLogger("lunar_demo.serve")
+
+SAVE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]{0,39}$")
+_NAMES = {"ppo": "PPO", "dqn": "DQN", "astar": "A*"}
+
+
+class Jobs:
+    """Comparison, saving and training for one lab.
+
+    Args:
+        runs_dir: where training runs and saved agents go.
+        catalog: the lab's agents (what compare drives, what save copies, what training adds).
+        bulletin: counters and messages.
+        trainer: a TrainingManager (made on demand when None).
+    """
+
+    def __init__(self, runs_dir: Path, catalog: AgentCatalog, bulletin: Bulletin, trainer: Any = None) -> None:
+        self.runs_dir = Path(runs_dir)
+        self.catalog = catalog
+        self.bulletin = bulletin
+        self.compare_result: Optional[dict[str, Any]] = None
+        self.compare_state = "idle"
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="lab-jobs")
+        self.trainer = None
+        if trainer is not None:
+            self._attach(trainer)
+
+    def close(self) -> None:
+        if self.trainer is not None:
+            self.trainer.shutdown()
+        self._pool.shutdown(wait=False, cancel_futures=True)
+
+    # ================================================================ training
+    def _attach(self, trainer) -> None:
+        self.trainer = trainer
+        self.catalog.trainer = trainer
+        if trainer.on_change is None:
+            trainer.on_change = self._training_changed
+
+    def ensure_trainer(self):
+        """The training manager (made on first use)."""
+        if self.trainer is None:
+            from .trainer import TrainingManager
+
+            self._attach(TrainingManager(self.runs_dir))
+        elif self.trainer.on_change is None:
+            self.trainer.on_change = self._training_changed
+        return self.trainer
+
+    def _training_changed(self, status) -> None:
+        """TrainingManager listener (its watcher thread): bump versions, refresh agents at the end."""
+        self.bulletin.versions.training += 1
+        if status.state not in ("done", "stopped", "error"):
+            return
+        self.catalog.refresh()
+        if status.state == "error":
+            self.bulletin.say(f"training {status.run} crashed: {status.error} (the lab keeps running; see the log)",
+                              "error")
+        else:
+            self.bulletin.say(f"training {status.run}: {status.message}")
+        self.catalog.training_finished(status.run)
+
+    def train(self, algo: str, preset: str, timesteps: int, stages: list[str], note: str, small: bool,
+              overrides: dict[str, Any], seed: int, n_envs: Optional[int] = None) -> str:
+        """Start training beside the server (a child process, kinematic mode); returns the message."""
+        tr = self.ensure_trainer()
+        try:
+            run = tr.start(algo, preset, int(timesteps), stages, mode="kinematic", small=small,
+                           overrides=overrides, seed=seed, n_envs=n_envs)
+        except ValueError as exc:
+            return self.bulletin.say(str(exc), "warn")
+        return self.bulletin.say(f"training {run}: {algo} ({preset}) for {int(timesteps):,} steps on "
+                                 f"{', '.join(stages)}, kinematic mode, in a separate process{note}")
+
+    def stop_training(self) -> str:
+        if self.trainer is None:
+            return "no training is running"
+        return self.bulletin.say(self.trainer.stop())
+
+    # ================================================================ saving
+    def save_agent(self, name: str, current: str) -> str:
+        """Copy the driving policy (or the last trained one) into ``<runs>/agents/<name>``."""
+        name = str(name).strip()
+        say = self.bulletin.say
+        if not SAVE_NAME.match(name):
+            return say("a name is 1-40 letters, digits, '-' or '_', starting with a letter or digit", "warn")
+        dest = self.runs_dir / "agents" / name
+        if dest.exists():
+            return say(f"an agent named '{name}' already exists; choose another name", "warn")
+        src: Optional[Path] = None
+        kind, folder = self.catalog.entry(current)
+        if kind in ("folder", "live") and not current.startswith(("shipped: ", "saved: ")):
+            src = Path(folder)
+        elif self.trainer is not None and self.trainer.finished_runs:
+            src = self.trainer.run_folder(self.trainer.finished_runs[-1])
+        if src is None or not (src / "agent.json").is_file():
+            return say("nothing to save yet: train an agent first (Train tab)", "warn")
+        self._pool.submit(self._copy, src, dest, name)
+        return f"saving '{name}'…"
+
+    def _copy(self, src: Path, dest: Path, name: str) -> None:
+        """Write the copy in a hidden folder and rename it into place (never half an agent)."""
+        from agents.store import atomic_write_text
+
+        try:
+            tmp = dest.with_name(f".{name}.tmp")
+            shutil.rmtree(tmp, ignore_errors=True)
+            tmp.mkdir(parents=True)
+            shutil.copy2(src / "policy.pt", tmp / "policy.pt")
+            info = json.loads((src / "agent.json").read_text())
+            info["saved_as"] = name
+            info["saved_from"] = src.name if src.name != "live" else f"{src.parent.name}/live"
+            atomic_write_text(tmp / "agent.json", json.dumps(info, indent=2) + "\n")
+            tmp.rename(dest)
+            self.catalog.refresh()
+            self.bulletin.say(f"saved agent '{name}' (from {info['saved_from']}); pick it as 'saved: {name}'")
+        except Exception as exc:  # noqa: BLE001
+            log.exception("save failed")
+            self.bulletin.say(f"saving '{name}' failed: {exc}", "error")
+
+    # ================================================================ compare
+    def start_compare(self) -> bool:
+        """Mark a comparison as running; False when one already is."""
+        if self.compare_state == "running":
+            return False
+        self.compare_state = "running"
+        self.bulletin.versions.compare += 1
+        return True
+
+    def compare(self, task: dict[str, Any], stage_label: str, current: str) -> None:
+        """Queue a comparison of this task (called with the playback's capture)."""
+        self._pool.submit(self._run_compare, task, stage_label, current)
+
+    def _run_compare(self, task: dict[str, Any], stage_label: str, current: str) -> None:
+        from agents.evaluate import PAPER_TABLE5, run_episode
+        from agents.metrics import aggregate
+        from lunar_env.env import LunarRoverEnv
+
+        out: dict[str, Any] = {"agents": {}, "paths": {}, "planned": None, "missing": {}, "paper": PAPER_TABLE5,
+                               "stage": stage_label, "start": task["start"], "goal": task["goal"],
+                               "mode": task["cfg"].mode}
+        env = None
+        try:
+            env = LunarRoverEnv(config=task["cfg"], heightmap=task["hm"])
+            for key in ("ppo", "dqn", "astar"):
+                got = self._compare_agent(key, env, current)
+                if isinstance(got, str):
+                    out["missing"][key] = got
+                    continue
+                label, agent = got
+                self.bulletin.say(f"compare: {_NAMES[key]} ({label}) driving…")
+                rec = run_episode(env, agent, task["seed"], None,
+                                  options={"start": task["start"], "goal": task["goal"]}, record_path=True)
+                out["agents"][key] = {"label": label, **aggregate([rec]), "termination": rec["termination"]}
+                out["paths"][key] = rec["path"]
+                if key == "astar" and "planned_path" in rec:
+                    out["planned"] = rec["planned_path"]
+            self.compare_result = out
+            done = ", ".join(f"{_NAMES[k]} {v['termination']}" for k, v in out["agents"].items())
+            self.bulletin.say(f"compare done: {done}")
+        except Exception as exc:  # noqa: BLE001
+            log.exception("compare failed")
+            self.bulletin.say(f"compare failed: {exc}", "error")
+        finally:
+            if env is not None:
+                env.close()
+            self.compare_state = "idle"
+            self.bulletin.versions.compare += 1
+
+    def _compare_agent(self, key: str, env, current: str):
+        """(label, agent) to compare for ``key``, or why there is none."""
+        if key == "astar":
+            return ASTAR, self.catalog.build(ASTAR)
+        label, folder = self.catalog.pick_policy(key, current)
+        if folder is None:
+            return f"no {key.upper()} agent yet: train one (Train tab, algorithm {key})"
+        from agents.store import load_policy
+
+        return label, load_policy(folder, env.observation_space, env.action_space, name=folder.name)
