@@ -460,7 +460,7 @@ def evaluate(
     """
     import torch
 
-    from lunar_env.env import LunarRoverEnv
+    from curricula import make_env
 
     from .stratify import paired as pair_test
 
@@ -469,7 +469,7 @@ def evaluate(
     torch.set_num_threads(torch_threads)
     own = env is None
     if own:
-        env = LunarRoverEnv(stage, mode=mode, small=small)
+        env = make_env(stage, mode=mode, small=small)
     try:
         main = _variants(agent_spec, env, seed, actions, greedy)
         other = _variants(against, env, seed, actions, greedy) if against else {}
@@ -540,7 +540,7 @@ def compare(
     """
     import torch
 
-    from lunar_env.env import LunarRoverEnv
+    from curricula import make_env
 
     from .stratify import paired_all
 
@@ -549,7 +549,7 @@ def compare(
     per_stage: dict[str, dict[str, Any]] = {}
     detail: dict[str, dict[str, Any]] = {}
     for stage in stages:
-        env = LunarRoverEnv(stage, mode=mode, small=small)
+        env = make_env(stage, mode=mode, small=small)
         try:
             runs: dict[str, Any] = {}
             for name, spec in agents.items():

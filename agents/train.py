@@ -4,7 +4,7 @@ Reads top to bottom: build the vectorised env on the first stage → build (or r
 the model → ``model.learn`` with a callback that logs episodes, promotes to the next
 stage when the success rate over a window reaches a threshold (or the stage's share
 of the budget is spent), and checkpoints atomically. Stage changes go through
-``VecEnv.env_method("set_stage", ...)`` and apply at each env's next reset.
+``VecEnv.env_method("configure", cfg, new_map=True)`` and apply at each env's next reset.
 
 A run folder holds:
 - ``agent.json`` + ``policy.pt``: the final policy, weights only (what ships);
@@ -39,7 +39,7 @@ import numpy as np
 import yaml
 from stable_baselines3.common.callbacks import BaseCallback
 
-from curricula import TRAIN_STAGES
+from curricula import TRAIN_STAGES, load_stage
 
 from .algos import ALGO_CLASSES, make_model, preset, transition_bytes
 from .metrics import EPISODE_KEYS, EpisodeStats
@@ -113,9 +113,9 @@ def _worker_env(stage: str, mode: str, small: bool, overrides: dict[str, Any]):
     import torch
 
     torch.set_num_threads(1)  # workers only step the env; the learner owns the cores
-    from lunar_env.env import LunarRoverEnv
+    from curricula import make_env
 
-    return LunarRoverEnv(stage, mode=mode, small=small, overrides=overrides or None)
+    return make_env(stage, mode=mode, small=small, overrides=overrides or None)
 
 
 def _env_factory(stage: str, mode: str, small: bool, overrides: dict[str, Any], seed: int):
@@ -145,9 +145,9 @@ def make_vec_env(spec: TrainSpec, stage: str, n_envs: int, normalize_reward: boo
         vec = SubprocVecEnv(fns, start_method="forkserver")
     else:
         # in-process env keeps Ctrl-C for the trainer: don't ignore SIGINT here
-        from lunar_env.env import LunarRoverEnv
+        from curricula import make_env
 
-        vec = DummyVecEnv([lambda: LunarRoverEnv(stage, mode=spec.mode, small=spec.small, overrides=ov)])
+        vec = DummyVecEnv([lambda: make_env(stage, mode=spec.mode, small=spec.small, overrides=ov)])
     vec = VecMonitor(vec)
     vec.seed(spec.seed)
     if normalize_reward:
@@ -302,7 +302,8 @@ class CurriculumCallback(BaseCallback):
         self.state.stage_start = self.state.timesteps
         new = self.spec.stages[self.state.stage_index]
         ov = {"new_map_every": self.spec.new_map_every, **self.spec.overrides}
-        self.training_env.env_method("set_stage", new, small=self.spec.small, **ov)
+        cfg = dataclasses.replace(load_stage(new, small=self.spec.small, overrides=ov), mode=self.spec.mode)
+        self.training_env.env_method("configure", cfg, new_map=True)
         self.window = []
         if self.progress_fn:
             self.progress_fn({**self.report(), "event": f"promoted {old} → {new} ({self._reason})"})
@@ -342,9 +343,9 @@ def _check_memory(spec: TrainSpec, pcfg, resume: bool) -> None:
     clone = spec.bc_episodes > 0 and not resume
     if spec.algo != "dqn" and not clone:
         return
-    from lunar_env.env import LunarRoverEnv
+    from curricula import make_env
 
-    env = LunarRoverEnv(spec.stages[0], mode=spec.mode, small=spec.small, overrides=spec.overrides or None)
+    env = make_env(spec.stages[0], mode=spec.mode, small=spec.small, overrides=spec.overrides or None)
     per, t = transition_bytes(env.observation_space), env.cfg.max_steps
     env.close()
     if spec.algo == "dqn":

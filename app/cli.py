@@ -275,7 +275,7 @@ def bench(
     """Control steps per second per mode and stage, cost of each part, memory, reset times;
     with --train, a training recipe's steps per second."""
     from curricula import stage_names
-    from lunar_env.bench import format_table, run_bench
+    from .bench import format_table, run_bench
 
     st = [s.strip() for s in stages.split(",") if s.strip()]
     md = [m.strip() for m in modes.split(",") if m.strip()]

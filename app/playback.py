@@ -66,9 +66,7 @@ class SwitchStage:
 
     stage: str
     label: str  # how messages name it ("scene1 (small)")
-    env_stage: str  # the curriculum stage the env loads (scene3 for a loaded DEM)
-    small: bool
-    cfg: EnvConfig
+    cfg: EnvConfig  # the stage's resolved config (scene3's for a loaded DEM)
     heightmap: Any = None  # a loaded DEM, or None for the stage's own maps
 
 
@@ -267,10 +265,8 @@ class Playback:
         """Reset the env with the pending settings and the next seed."""
         self._hold = 0
         old_hm = self.env.hm
-        # The settings model's pending config goes to the env at the reset. (With
-        # ``reset(options={"config": cfg})`` in the env this is one call.)
-        self.env.configure(config=self.settings.pending)
-        self.obs, info = self.env.reset(seed=self.next_seed)
+        # The settings model's pending config goes to the env at the reset.
+        self.obs, info = self.env.reset(seed=self.next_seed, options={"config": self.settings.pending})
         self.seed = self.next_seed
         self.next_seed += 1
         self.episode += 1
@@ -302,8 +298,7 @@ class Playback:
 
     def _on_stage(self, cmd: SwitchStage) -> None:
         try:
-            self.env.set_stage(cmd.env_stage, small=cmd.small)  # forgets the old stage's map
-            self.env.configure(config=cmd.cfg)
+            self.env.configure(config=cmd.cfg, new_map=True)  # forgets the old stage's map
             if cmd.heightmap is not None:
                 self.env.set_heightmap(cmd.heightmap)
             self.settings.replace(cmd.cfg)

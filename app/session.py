@@ -182,8 +182,7 @@ class LabSession:
         except ConfigError as exc:
             return self.say(f"could not switch to {stage}: {exc}", "error")
         dem = stage == DEM_STAGE
-        self.playback.put(pb.SwitchStage(stage, self.stage_label(stage), "scene3" if dem else stage,
-                                         False if dem else self.small, cfg, self._dem_map() if dem else None))
+        self.playback.put(pb.SwitchStage(stage, self.stage_label(stage), cfg, self._dem_map() if dem else None))
         return self.say(f"switching to {self.stage_label(stage)}: building its map, then a new episode…")
 
     # ================================================================ settings

@@ -93,3 +93,23 @@ def load_stage(
     if name not in valid:
         raise ConfigError(f"unknown stage '{name}'; valid stages are: {', '.join(valid)}")
     return resolve(_parse(_stage_text(name), f"curricula/{name}.yaml"), name, small=small, overrides=overrides)
+
+
+def make_env(
+    stage: str = "scene1",
+    mode: str | None = None,
+    small: bool = False,
+    overrides: Mapping[str, Any] | None = None,
+    **kwargs: Any,
+):
+    """A :class:`lunar_env.env.LunarRoverEnv` on a curriculum stage (the Gymnasium entry point
+    of ``LunarRover-v0``): ``make_env("scene2", mode="kinematic", small=True)``.
+
+    Args:
+        stage, small, overrides: as for :func:`load_stage`.
+        mode: "physics" or "kinematic" (default: the stage's).
+        kwargs: ``heightmap``, ``map_seed``, ``render_mode`` for the env.
+    """
+    from lunar_env.env import LunarRoverEnv
+
+    return LunarRoverEnv(load_stage(stage, small=small, overrides=overrides), mode=mode, **kwargs)

@@ -90,10 +90,12 @@ class LunarRoverEnv(gym.Env):
     "time_limit" after ``max_steps`` (T). ``info["termination"]`` says which.
 
     ## Arguments
-    ``stage`` (a curriculum key or a YAML path), ``mode`` ("kinematic" | "physics"),
-    ``small`` (the stage's small variant), ``overrides`` (nested settings), ``config``
-    (a resolved :class:`EnvConfig`, instead of the stage), ``heightmap`` (use this map),
-    ``map_seed`` (fix the procedural map), ``render_mode`` ("rgb_array").
+    ``config`` (a resolved :class:`EnvConfig`; default: the defaults, scene1-like),
+    ``mode`` ("kinematic" | "physics", overriding the config's), ``overrides`` (nested
+    settings on top), ``heightmap`` (use this map), ``map_seed`` (fix the procedural map),
+    ``render_mode`` ("rgb_array"). Curriculum stages are resolved above this package:
+    ``gym.make("LunarRover-v0", stage="scene2")`` or ``lunar_demo.curricula.make_env``.
+    ``reset(options={"config": cfg})`` switches the configuration at that reset.
 
     ## Version History
     - v0: first release; later, ``task: line`` for the ``hazards`` stage (spaces, reward,
@@ -104,20 +106,19 @@ class LunarRoverEnv(gym.Env):
 
     def __init__(
         self,
-        stage: str = "scene1",
-        mode: Optional[str] = None,
-        small: bool = False,
-        overrides: Optional[Mapping[str, Any]] = None,
         config: Optional[EnvConfig] = None,
+        mode: Optional[str] = None,
+        overrides: Optional[Mapping[str, Any]] = None,
         heightmap: Optional[HeightMap] = None,
         map_seed: Optional[int] = None,
         render_mode: Optional[str] = None,
     ) -> None:
         if config is None:
-            from curricula import load_stage
-
-            config = load_stage(stage, small=small, overrides=overrides)
-        elif overrides:
+            config = EnvConfig()
+        elif not isinstance(config, EnvConfig):
+            raise ConfigError(f"LunarRoverEnv takes an EnvConfig, not {config!r}; for a curriculum stage use "
+                              "gym.make('LunarRover-v0', stage=...) or lunar_demo.curricula.make_env(stage)")
+        if overrides:
             config = validate(merge_overrides(config, overrides))
         if mode is not None:
             config = validate(dataclasses.replace(config, mode=mode))
@@ -167,11 +168,13 @@ class LunarRoverEnv(gym.Env):
         return self.timings
 
     # ------------------------------------------------------------------ config
-    def configure(self, config: Optional[EnvConfig] = None, **overrides: Any) -> str:
-        """Change settings from the next reset on (the viewer's sliders, curriculum promotion).
+    def configure(self, config: Optional[EnvConfig] = None, *, new_map: bool = False, **overrides: Any) -> str:
+        """Change settings from the next reset on (the lab's settings, curriculum promotion
+        through ``VecEnv.env_method("configure", cfg, new_map=True)``).
 
         Args:
             config: a whole new stage configuration, or None to keep the current one.
+            new_map: forget a fixed map and map seed (a new stage draws its own maps).
             overrides: nested overrides applied on top, e.g. ``reward={"alpha_s": 0}``.
 
         Returns:
@@ -192,17 +195,10 @@ class LunarRoverEnv(gym.Env):
             raise ConfigError("state_attitude changes the observation space and cannot change on a live env; "
                               "make a new env with it set")
         self._pending = cfg
+        if new_map:
+            self._fixed_map = None
+            self._map_seed = None
         return "applies at the next reset"
-
-    def set_stage(self, stage: str, small: bool = False, **overrides: Any) -> str:
-        """Switch curriculum stage at the next reset (use through ``VecEnv.env_method``)."""
-        from curricula import load_stage
-
-        cfg = load_stage(stage, small=small, overrides=overrides or None)
-        cfg = dataclasses.replace(cfg, mode=self.cfg.mode)
-        self._fixed_map = None
-        self._map_seed = None
-        return self.configure(cfg)
 
     def set_heightmap(self, hm: HeightMap) -> str:
         """Drive on this map from the next reset on (a loaded DEM, say)."""
@@ -403,6 +399,8 @@ class LunarRoverEnv(gym.Env):
     def reset(self, *, seed: Optional[int] = None, options: Optional[Mapping[str, Any]] = None):
         super().reset(seed=seed)
         options = dict(options or {})
+        if options.get("config") is not None:
+            self.configure(config=options["config"])
         self._ensure_map(options)
         self._reset_episode_fields()
         start = goal = None

@@ -16,12 +16,12 @@ import pytest
 import torch as th
 from typer.testing import CliRunner
 
+from curricula import make_env as stage_env
 from agents.algos import preset
 from agents.networks import LightExtractor, PaperExtractor
 from agents.store import AgentError, load_policy
 from agents.train import TrainError, TrainSpec, train
 from app.cli import app
-from lunar_env.env import LunarRoverEnv
 
 runner = CliRunner()
 ROOT = Path(__file__).resolve().parents[1]
@@ -29,7 +29,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def space():
-    return LunarRoverEnv("scene1", small=True).observation_space
+    return stage_env("scene1", small=True).observation_space
 
 
 def test_extractor_shapes(space):
@@ -91,7 +91,7 @@ def test_train_via_cli_and_roundtrip(tmp_path, algo):
     from agents.algos import ALGO_CLASSES
 
     full = ALGO_CLASSES[algo].load(out / "checkpoint" / "model.zip", device="cpu")
-    env = LunarRoverEnv("scene1", small=True)
+    env = stage_env("scene1", small=True)
     agent = load_policy(out, env.observation_space, env.action_space, greedy=True)
     obs, _ = env.reset(seed=0)
     for _ in range(20):
@@ -185,7 +185,7 @@ def test_refuses_nonempty_out_and_unknown_stage(tmp_path):
 
 def test_agent_for_another_observation_space_is_refused(tmp_path):
     train(_spec(tmp_path, "o", timesteps=64))
-    env = LunarRoverEnv("scene1", small=True, overrides={"lidar": {"beams": 90}})
+    env = stage_env("scene1", small=True, overrides={"lidar": {"beams": 90}})
     with pytest.raises(AgentError, match=r"trained for observation space .*180.* this env has observation space .*90"):
         load_policy(tmp_path / "o", env.observation_space, env.action_space)
     with pytest.raises(AgentError, match="no agent.json"):

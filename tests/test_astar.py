@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from curricula import make_env as stage_env
 from agents.astar import (
     AStarAgent,
     PlanningError,
@@ -193,7 +194,7 @@ def test_rock_is_blocked_with_its_inflation_radius():
 
 def test_scene_fbm_roughness_is_not_an_obstacle():
     cfg = TraversabilityConfig()
-    env = LunarRoverEnv("scene1")
+    env = stage_env("scene1")
     env.reset(seed=0)
     hz = hazards(env.hm, cfg)
     assert not (hz["slope"] | hz["roughness"] | hz["step"]).any()
@@ -300,7 +301,7 @@ def run_episode(env: LunarRoverEnv, agent: AStarAgent, seed: int) -> dict:
 
 
 def test_follower_reaches_the_goal_on_scene1():
-    env = LunarRoverEnv("scene1", mode="kinematic")
+    env = stage_env("scene1", mode="kinematic")
     agent = AStarAgent()
     causes = [run_episode(env, agent, s)["termination"] for s in range(5)]
     # Seed 2 starts 100° off the goal direction and arrives on step 100 of T = 100:
@@ -310,7 +311,7 @@ def test_follower_reaches_the_goal_on_scene1():
 
 
 def test_follower_reaches_the_goal_on_small_scene2():
-    env = LunarRoverEnv("scene2", small=True, mode="kinematic")
+    env = stage_env("scene2", small=True, mode="kinematic")
     agent = AStarAgent()
     causes = [run_episode(env, agent, s)["termination"] for s in range(5)]
     assert causes.count("goal") >= 4, causes  # 5 of 5 when written
@@ -354,7 +355,7 @@ def test_predict_replans_for_a_new_episode_without_reset():
 def test_follower_reaches_most_goals_on_the_full_scene2():
     # scene2 is meant to be passable for a planner that knows the map (its YAML says
     # how it was calibrated): A* reached 19 of 20 goals there in physics mode.
-    env = LunarRoverEnv("scene2", mode="kinematic")
+    env = stage_env("scene2", mode="kinematic")
     agent = AStarAgent()
     causes = [run_episode(env, agent, s)["termination"] for s in range(6)]
     assert causes.count("goal") >= 5, causes

@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from curricula import make_env as stage_env
 from agents.agent import Agent
 from agents.astar import PAPER_ASTAR, SAFE_ASTAR, AStarAgent, TraversabilityConfig, plan
 from agents.baselines import (
@@ -19,7 +20,7 @@ from agents.baselines import (
 )
 from agents.evaluate import RandomAgent, evaluate, make_agent
 from lunar_env.config import RewardConfig
-from lunar_env.env import ACTIONS, LunarRoverEnv
+from lunar_env.env import ACTIONS
 from lunar_env.procedural import crater_profile
 from lunar_env.terrain import from_function
 
@@ -180,7 +181,7 @@ def test_make_agent_resolves_every_built_in(flat_map):
 
 
 def test_both_astars_reach_the_goal_on_scene1():
-    env = LunarRoverEnv("scene1", mode="kinematic")
+    env = stage_env("scene1", mode="kinematic")
     res = {}
     for spec in ("astar", "astar-safe"):
         agent = make_agent(spec, env)

@@ -10,6 +10,7 @@ import pytest
 
 import lunar_env  # noqa: F401  (registers LunarRover-v0)
 from curricula import STAGES
+from curricula import make_env as stage_env
 from lunar_env.config import ConfigError
 from lunar_env.env import ACTIONS, LunarRoverEnv
 from lunar_env.terrain import TerrainError, flat
@@ -25,7 +26,7 @@ def test_check_env_every_stage_small(stage, mode):
     from gymnasium.utils.env_checker import check_env as gym_check
     from stable_baselines3.common.env_checker import check_env as sb3_check
 
-    env = LunarRoverEnv(stage, mode=mode, small=True)
+    env = stage_env(stage, mode=mode, small=True)
     gym_check(env, skip_render_check=True)
     sb3_check(env, warn=True)
     env.close()
@@ -46,13 +47,13 @@ def test_check_env_full_size(stage, mode):
 def test_check_env_large_stages(stage):
     from stable_baselines3.common.env_checker import check_env as sb3_check
 
-    env = LunarRoverEnv(stage, mode="kinematic")
+    env = stage_env(stage, mode="kinematic")
     sb3_check(env, warn=True)
     env.close()
 
 
 def test_spaces_are_the_papers():
-    env = LunarRoverEnv("scene2", small=True)
+    env = stage_env("scene2", small=True)
     sp = env.observation_space
     assert sp["depth"].shape == (4, 80, 80) and sp["depth"].dtype == np.uint8
     assert sp["lidar"].shape == (3, 180) and sp["lidar"].dtype == np.float32
@@ -60,13 +61,13 @@ def test_spaces_are_the_papers():
     assert env.action_space.n == 10
     # spaces never change between stages
     for s in STAGES:
-        assert LunarRoverEnv(s, small=True).observation_space == sp
+        assert stage_env(s, small=True).observation_space == sp
 
 
 @pytest.mark.parametrize("mode", MODES)
 def test_determinism_same_seed(mode):
-    a = LunarRoverEnv("scene2", mode=mode, small=True)
-    b = LunarRoverEnv("scene2", mode=mode, small=True)
+    a = stage_env("scene2", mode=mode, small=True)
+    b = stage_env("scene2", mode=mode, small=True)
     oa, ia = a.reset(seed=7)
     ob, ib = b.reset(seed=7)
     rng = np.random.default_rng(0)
@@ -91,7 +92,7 @@ def test_determinism_same_seed(mode):
 
 
 def test_different_seeds_differ():
-    a = LunarRoverEnv("scene2", small=True)
+    a = stage_env("scene2", small=True)
     o1, _ = a.reset(seed=1)
     s1 = a.start.copy()
     o2, _ = a.reset(seed=2)
@@ -209,7 +210,7 @@ def test_truncation_at_T(flat_map):
 
 
 def test_info_fields_every_step():
-    env = LunarRoverEnv("scene2", small=True)
+    env = stage_env("scene2", small=True)
     _, info = env.reset(seed=0)
     _, _, _, _, info = env.step(3)
     for k in ("v_cmd", "omega_cmd", "pitch_deg", "roll_deg", "slip_model", "slip_angle_model_deg",
@@ -220,7 +221,7 @@ def test_info_fields_every_step():
 
 
 def test_spawn_rules():
-    env = LunarRoverEnv("scene2", small=True)
+    env = stage_env("scene2", small=True)
     for s in range(10):
         env.reset(seed=s)
         assert np.hypot(*env.start[:2]) <= 5.0 + 1e-9
@@ -237,17 +238,25 @@ def test_configure_applies_at_next_reset(flat_map):
     assert env.cfg.reward.alpha_s == 0.0
 
 
-def test_set_stage_switches_map():
-    env = LunarRoverEnv("scene1", small=True)
+def test_a_new_stage_config_switches_the_map_at_reset():
+    """Curriculum promotion (configure through env_method) and the lab (reset options) both
+    hand the env a whole config; a new stage forgets the fixed map seed of the old one."""
+    from curricula import load_stage
+
+    env = stage_env("scene1", small=True, map_seed=5)
     env.reset(seed=0)
     a = env.hm.size_m
-    env.set_stage("scene2", small=True)
+    env.configure(load_stage("scene2", small=True), new_map=True)
     env.reset(seed=0)
     assert env.cfg.name == "scene2-small" and env.hm.size_m != a
+    env.reset(seed=0, options={"config": load_stage("scene1", small=True)})
+    assert env.cfg.name == "scene1-small" and env.hm.size_m == a
+    with pytest.raises(ConfigError, match="takes an EnvConfig"):
+        LunarRoverEnv("scene1")
 
 
 def test_render_and_snapshot():
-    env = LunarRoverEnv("scene2", small=True, render_mode="rgb_array")
+    env = stage_env("scene2", small=True, render_mode="rgb_array")
     env.reset(seed=0)
     for _ in range(5):
         env.step(2)
@@ -263,7 +272,7 @@ def test_render_and_snapshot():
 # scripted goal-seeker is meant to fail there: tests/test_hazards.py drives it with A*.
 @pytest.mark.parametrize("stage", [s for s in STAGES if s != "hazards"])
 def test_random_rollout_and_scripted_drive_small(stage):
-    env = LunarRoverEnv(stage, small=True)
+    env = stage_env(stage, small=True)
     env.reset(seed=0)
     env.action_space.seed(0)
     for _ in range(40):
@@ -309,20 +318,20 @@ def test_physics_and_kinematic_agree_on_gentle_ground(slope):
 
 
 def test_map_seed_selects_and_new_map_every():
-    env = LunarRoverEnv("scene2", small=True, overrides={"new_map_every": 2})
+    env = stage_env("scene2", small=True, overrides={"new_map_every": 2})
     env.reset(seed=0, options={"map_seed": 5})
     a = env.hm
     env.reset(seed=1, options={"map_seed": 5})
     assert env.hm is a  # same seed: no rebuild; the map's second episode
     env.reset(seed=2)
     assert env.hm is not a and env.map_seed != 5  # every 2 resets: a fresh map
-    b = LunarRoverEnv("scene2", small=True)
+    b = stage_env("scene2", small=True)
     b.reset(seed=0, options={"map_seed": 5})
     np.testing.assert_array_equal(b.hm.heights, a.heights)
 
 
 def test_start_heading_faces_goal_within_jitter():
-    env = LunarRoverEnv("scene2", small=True)
+    env = stage_env("scene2", small=True)
     for s in range(20):
         env.reset(seed=s)
         bearing = math.atan2(env.goal[1] - env.start[1], env.goal[0] - env.start[0])
@@ -361,7 +370,7 @@ def test_tasks_are_connected_by_gentle_ground():
 
 def test_a_map_with_its_centre_in_a_crater_is_replaced_by_the_next_seed():
     # scene3's procedural map 5 has no ground under 12° within 5 m of its centre.
-    env = LunarRoverEnv("scene3", mode="kinematic")
+    env = stage_env("scene3", mode="kinematic")
     _, info = env.reset(seed=0, options={"map_seed": 5})
     assert env.map_seed == 6 and info["task_connected"]
     fixed = make_env(plane_map(60.0, slope_deg=30.0))  # a given map is never replaced

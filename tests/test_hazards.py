@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from curricula import TRAIN_STAGES, load_stage
+from curricula import make_env as stage_env
 from lunar_env.config import ConfigError
 from lunar_env.env import LunarRoverEnv
 from lunar_env.procedural import hazard_course
@@ -54,13 +55,13 @@ def test_seeded_map_and_task(small_terrain):
     assert not np.array_equal(a.heights, build_heightmap(small_terrain, 6).heights)
     tasks = []
     for _ in range(2):
-        env = LunarRoverEnv("hazards", small=True)
+        env = stage_env("hazards", small=True)
         env.reset(seed=11, options={"map_seed": 4})
         tasks.append((env.start.copy(), env.goal.copy()))
         env.close()
     np.testing.assert_array_equal(tasks[0][0], tasks[1][0])
     np.testing.assert_array_equal(tasks[0][1], tasks[1][1])
-    env = LunarRoverEnv("hazards", small=True)
+    env = stage_env("hazards", small=True)
     env.reset(seed=11, options={"map_seed": 6})
     assert not np.array_equal(env.goal, tasks[0][1])
     env.close()
@@ -114,7 +115,7 @@ def test_line_crosses_steep_ground_for_most_seeds(small_terrain):
 
 @pytest.mark.parametrize("small", [True, False])
 def test_every_task_connected_and_on_the_course(small):
-    env = LunarRoverEnv("hazards", small=small)
+    env = stage_env("hazards", small=small)
     cfg = env.cfg
     ends = set()
     for k in range(20):
@@ -138,7 +139,7 @@ def test_astar_arrives_where_driving_straight_fails():
 
     res = evaluate("astar", "hazards", episodes=6, seed=1000, mode="kinematic", small=True)
     assert res["success_rate"] >= 5 / 6
-    env = LunarRoverEnv("hazards", small=True)
+    env = stage_env("hazards", small=True)
     arrived = 0
     for k in range(12):
         obs, _ = env.reset(seed=k, options={"map_seed": 500 + k})

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from curricula import make_env as stage_env
 from agents.evaluate import make_agent
 from agents.hierarchical import WaypointPolicyAgent, project_onto_path
-from lunar_env.env import LunarRoverEnv
 
 from .conftest import goal_seeker, make_env
 from .test_astar import gap_wall_map
@@ -74,7 +74,7 @@ def test_no_path_falls_back_to_the_goal_and_specs_resolve():
     assert "no connected path" in agent.plan_error
     assert np.allclose(agent.subgoal(np.array([-10.0, 0.0])), [-8.0, 0.0])  # on the line to the goal
 
-    env = LunarRoverEnv("scene1", mode="kinematic", small=True)
+    env = stage_env("scene1", mode="kinematic", small=True)
     a = make_agent("astar+ppo_scene1", env)
     assert isinstance(a, WaypointPolicyAgent) and a.name == "astar+ppo_scene1"
     with pytest.raises(ValueError, match="astar\\+NAME"):

@@ -12,11 +12,12 @@ import pytest
 from stable_baselines3.common.vec_env import DummyVecEnv
 from typer.testing import CliRunner
 
+from curricula import make_env as stage_env
 from agents.algos import make_model, preset
 from agents.imitation import CloneConfig, CloneError, clone_policy, collect_demonstrations, merge_demonstrations
 from agents.store import load_policy, read_agent_info
 from app.cli import app
-from lunar_env.env import ACTIONS, LunarRoverEnv
+from lunar_env.env import ACTIONS
 
 runner = CliRunner()
 ROOT = Path(__file__).resolve().parents[1]
@@ -24,7 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def env():
-    e = LunarRoverEnv("scene1", small=True)
+    e = stage_env("scene1", small=True)
     yield e
     e.close()
 
@@ -72,7 +73,7 @@ def test_cloning_makes_the_policy_imitate_the_expert():
     """Cloning fits A*'s actions, and amplifying the heading error (--hp heading_gain=10) is what lets it."""
     import torch as th
 
-    env = LunarRoverEnv("scene1", small=True, overrides={"start_yaw_jitter_deg": 180.0})
+    env = stage_env("scene1", small=True, overrides={"start_yaw_jitter_deg": 180.0})
     demos = collect_demonstrations(env, CloneConfig(episodes=6, noise=0.2), seed=1)
     obs = {k: th.as_tensor(v) for k, v in demos["obs"].items()}
     acts = th.as_tensor(demos["actions"])
@@ -109,7 +110,7 @@ def test_train_cli_clones_then_trains_and_records_it(tmp_path):
     assert "--bc-episodes 3" in read_agent_info(out)["command"]
     assert json.loads((out / "bc.json").read_text())["epochs"][0]["epoch"] == 1
     # the gain travels with the agent, and fine-tuning it under another gain is refused
-    e = LunarRoverEnv("scene1", small=True)
+    e = stage_env("scene1", small=True)
     agent = load_policy(out, e.observation_space, e.action_space)
     assert float(agent.model.policy.features_extractor.state_gain[0]) == 10.0
     e.close()
@@ -135,7 +136,7 @@ def test_clone_only_run_makes_an_agent_without_rl(tmp_path):
     assert r.exit_code == 0, r.output
     summary = json.loads((out / "train.json").read_text())
     assert summary["timesteps"] == 0 and summary["episodes"] == 0 and summary["behaviour_cloning"]["samples"] > 0
-    e = LunarRoverEnv("scene1", small=True)
+    e = stage_env("scene1", small=True)
     obs, _ = e.reset(seed=0)
     assert 0 <= load_policy(out, e.observation_space, e.action_space).act(obs) < len(ACTIONS)
     e.close()

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from curricula import make_env as stage_env
 from agents.probes import FlatDepthAgent, flat_ground_depth
-from lunar_env.env import LunarRoverEnv
 from lunar_env.terrain import flat
 
 
@@ -21,7 +21,7 @@ class _Recorder:
 
 
 def test_flat_frame_is_what_the_camera_sees_on_flat_ground_anywhere():
-    env = LunarRoverEnv("scene1", small=True, heightmap=flat(40.0, 0.25))
+    env = stage_env("scene1", small=True, heightmap=flat(40.0, 0.25))
     frame = flat_ground_depth(env)
     obs, _ = env.reset(seed=1, options={"start": (3.0, -2.0, 1.1), "goal": (10.0, 5.0)})
     assert np.array_equal(obs["depth"][0], frame)
@@ -31,7 +31,7 @@ def test_flat_frame_is_what_the_camera_sees_on_flat_ground_anywhere():
 
 
 def test_wrapper_replaces_depth_only():
-    env = LunarRoverEnv("scene2", small=True, mode="kinematic")
+    env = stage_env("scene2", small=True, mode="kinematic")
     inner = _Recorder()
     agent = FlatDepthAgent(inner)
     obs, _ = env.reset(seed=3)
@@ -54,7 +54,7 @@ def test_flatdepth_agents_resolve_and_evaluate_through_the_cli():
     from agents.evaluate import make_agent, stochastic_policy
     from app.cli import app
 
-    env = LunarRoverEnv("scene1", small=True)
+    env = stage_env("scene1", small=True)
     agent = make_agent("flatdepth+ppo_scene1", env, greedy=True)
     assert isinstance(agent, FlatDepthAgent) and stochastic_policy(agent) is agent.policy
     env.close()

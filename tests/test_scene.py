@@ -7,6 +7,7 @@ import shutil
 import pytest
 
 from curricula import load_stage
+from curricula import make_env as stage_env
 from lunar_env.config import TerrainConfig
 from lunar_env.env import LunarRoverEnv
 from lunar_env.scene import build_heightmap, check_fits, dem_to_stage
@@ -43,7 +44,7 @@ def test_scene3_uses_a_cached_real_dem(tmp_path, monkeypatch):
     assert hm.provenance.kind == "real+procedural" and hm.provenance.resolution_m == 5.0
     assert hm.cell == 0.5 and 1000.0 <= hm.size_m[0] <= 1010.0
     assert "real DEM" in hm.provenance.describe()
-    env = LunarRoverEnv("scene3", mode="kinematic")
+    env = stage_env("scene3", mode="kinematic")
     env.reset(seed=0)
     assert env.hm.provenance.kind == "real+procedural"
     env.step(2)

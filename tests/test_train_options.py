@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch as th
 
+from curricula import make_env as stage_env
 from agents.algos import ALGO_CLASSES
 from agents.store import AgentError
 from agents.train import TrainSpec, train
@@ -64,9 +65,8 @@ def test_a_shared_extractor_seeds_separate_actor_and_critic_extractors(tmp_path)
                  hyper={"separate_networks": True, "n_steps": 2, "batch_size": 2, "n_epochs": 1})
     train(spec)
     from agents.store import load_policy
-    from lunar_env.env import LunarRoverEnv
 
-    env = LunarRoverEnv("scene1", small=True)
+    env = stage_env("scene1", small=True)
     child = load_policy(tmp_path / "sep", env.observation_space, env.action_space).model.policy
     assert child.vf_features_extractor is not child.pi_features_extractor
     # one update of one sample moved the weights a little; both started from the parent's
@@ -81,15 +81,14 @@ def test_a_shared_extractor_seeds_separate_actor_and_critic_extractors(tmp_path)
 
 def test_a_paper_state_parent_seeds_a_state_attitude_child_that_acts_alike(tmp_path):
     from agents.store import load_policy
-    from lunar_env.env import LunarRoverEnv
 
     train(_spec(tmp_path, "paper", timesteps=64))
     child_spec = _spec(tmp_path, "att", timesteps=2, init=str(tmp_path / "paper"),
                        overrides={"state_attitude": True}, hyper={"n_steps": 2, "batch_size": 2, "n_epochs": 1,
                                                                    "actor_lr": 1e-12, "critic_lr": 1e-12})
     train(child_spec)
-    e4 = LunarRoverEnv("scene1", small=True)
-    e6 = LunarRoverEnv("scene1", small=True, overrides={"state_attitude": True})
+    e4 = stage_env("scene1", small=True)
+    e6 = stage_env("scene1", small=True, overrides={"state_attitude": True})
     parent = load_policy(tmp_path / "paper", e4.observation_space, e4.action_space, greedy=True)
     child = load_policy(tmp_path / "att", e6.observation_space, e6.action_space, greedy=True)
     obs, _ = e6.reset(seed=5)
@@ -115,11 +114,10 @@ def _batch(agent, obs):
 def test_a_state_attitude_agent_drives_a_paper_state_env_as_it_drives_its_own(tmp_path):
     from agents.evaluate import TrainedViewAgent, make_agent, run_episode
     from agents.store import load_policy
-    from lunar_env.env import LunarRoverEnv
 
     train(_spec(tmp_path, "att", timesteps=64, overrides={"state_attitude": True}))
-    e4 = LunarRoverEnv("scene2", small=True)
-    e6 = LunarRoverEnv("scene2", small=True, overrides={"state_attitude": True})
+    e4 = stage_env("scene2", small=True)
+    e6 = stage_env("scene2", small=True, overrides={"state_attitude": True})
     adapted = make_agent(str(tmp_path / "att"), e4, greedy=True)
     assert isinstance(adapted, TrainedViewAgent) and adapted.attitude and adapted.depth_cfg is None
     own = load_policy(tmp_path / "att", e6.observation_space, e6.action_space, greedy=True)
@@ -135,12 +133,11 @@ def test_an_agent_trained_with_another_camera_sees_through_its_own_in_a_shared_e
     renders the agent's own camera, so it drives exactly as in its own env."""
     from agents.evaluate import TrainedViewAgent, make_agent, run_episode
     from agents.store import load_policy
-    from lunar_env.env import LunarRoverEnv
 
     tilt = {"depth": {"tilt_deg": 8.0, "mount_height_m": 0.4}}
     train(_spec(tmp_path, "cam", timesteps=64, overrides=tilt))
-    shared = LunarRoverEnv("scene2", small=True)
-    own_env = LunarRoverEnv("scene2", small=True, overrides=tilt)
+    shared = stage_env("scene2", small=True)
+    own_env = stage_env("scene2", small=True, overrides=tilt)
     adapted = make_agent(str(tmp_path / "cam"), shared, greedy=True)
     assert isinstance(adapted, TrainedViewAgent) and not adapted.attitude
     assert adapted.depth_cfg == own_env.cfg.depth != shared.cfg.depth

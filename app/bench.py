@@ -42,10 +42,10 @@ def bench_case(mode: str, stage: str, steps: int, seed: int = 0, small: bool = F
     """Time ``steps`` random-action control steps of one env (auto-reset, same map)."""
     _pin_one_core()
     rss0 = _rss_mb()
-    from lunar_env.env import LunarRoverEnv
+    from curricula import make_env
 
     rss_import = _rss_mb()
-    env = LunarRoverEnv(stage, mode=mode, small=small, overrides=None if depth else {"depth": {"enabled": False}})
+    env = make_env(stage, mode=mode, small=small, overrides=None if depth else {"depth": {"enabled": False}})
     t0 = time.perf_counter()
     env.reset(seed=seed)
     first_reset = time.perf_counter() - t0
@@ -102,9 +102,9 @@ def _case_in_child(args: tuple) -> dict[str, Any]:
 
 def _make_env(stage: str, mode: str, seed: int):
     def thunk():
-        from lunar_env.env import LunarRoverEnv
+        from curricula import make_env
 
-        env = LunarRoverEnv(stage, mode=mode)
+        env = make_env(stage, mode=mode)
         env.reset(seed=seed)
         return env
 
