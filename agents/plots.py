@@ -65,7 +65,7 @@ def plot_paths(stage: str, episodes_by_agent: dict[str, list[dict[str, Any]]], o
     """Figure 9: the paths of every agent for one start/goal on the map, and slip along them."""
     from curricula import load_stage
     from lunar_env.preview import hillshade
-    from lunar_env.scene import build_heightmap
+    from lunar_env.stage_map import build_heightmap
 
     plt = _plt()
     first = next(iter(episodes_by_agent.values()))[episode]

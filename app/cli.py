@@ -219,7 +219,7 @@ def terrain(
         return
     from curricula import load_stage
     from lunar_env.preview import render_preview
-    from lunar_env.scene import build_heightmap
+    from lunar_env.stage_map import build_heightmap
 
     if out is not None:
         check_output_file(out)

@@ -152,7 +152,7 @@ def _stage_dem(dem, seed: int):
 
     from curricula import load_stage
     from lunar_env.procedural import add_detail
-    from lunar_env.scene import dem_to_stage
+    from lunar_env.stage_map import dem_to_stage
 
     t = load_stage("scene3").terrain
     side = math.floor(min(dem.size_m))

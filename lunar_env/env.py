@@ -15,7 +15,7 @@ from . import reward as rw
 from .config import ConfigError, EnvConfig, merge_overrides, validate
 from .geometry import wrap_angle
 from .rover import RoverState, rover_from_mode
-from .scene import build_heightmap, check_fits
+from .stage_map import build_heightmap, check_fits
 from .sensors import DepthCamera, Lidar
 from .terrain import HeightMap, TerrainError
 

@@ -13,7 +13,7 @@ from curricula import make_env as stage_env
 from lunar_env.config import ConfigError
 from lunar_env.env import LunarRoverEnv
 from lunar_env.procedural import hazard_course
-from lunar_env.scene import build_heightmap
+from lunar_env.stage_map import build_heightmap
 
 from .conftest import goal_seeker
 

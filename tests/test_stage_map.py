@@ -10,7 +10,7 @@ from curricula import load_stage
 from curricula import make_env as stage_env
 from lunar_env.config import TerrainConfig
 from lunar_env.env import LunarRoverEnv
-from lunar_env.scene import build_heightmap, check_fits, dem_to_stage
+from lunar_env.stage_map import build_heightmap, check_fits, dem_to_stage
 from lunar_env.terrain import TerrainError, flat
 
 from .conftest import SHARED_DEM
