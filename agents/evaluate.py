@@ -460,7 +460,7 @@ def evaluate(
     """
     import torch
 
-    from curricula import make_env
+    from lunar_demo.curricula import make_env
 
     from .stratify import paired as pair_test
 
@@ -540,7 +540,7 @@ def compare(
     """
     import torch
 
-    from curricula import make_env
+    from lunar_demo.curricula import make_env
 
     from .stratify import paired_all
 

@@ -63,7 +63,7 @@ def plot_training_curve(run: Path, out: Path, every: int = 50) -> Path:
 def plot_paths(stage: str, episodes_by_agent: dict[str, list[dict[str, Any]]], out_dir: Path, episode: int = 0,
                small: bool = False) -> list[Path]:
     """Figure 9: the paths of every agent for one start/goal on the map, and slip along them."""
-    from curricula import load_stage
+    from lunar_demo.curricula import load_stage
     from lunar_env.preview import hillshade
     from lunar_env.stage_map import build_heightmap
 

@@ -12,6 +12,7 @@ or load weights.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import io
 import json
@@ -27,6 +28,37 @@ import numpy as np
 
 class AgentError(ValueError):
     """An agent file is missing, corrupt, or made for another observation space."""
+
+
+#: The import roots before ``lunar_demo`` (checkpoints made then pickle ``agents.algos.X``).
+_OLD_ROOTS = ("agents", "app", "curricula")
+
+
+@contextlib.contextmanager
+def old_module_paths():
+    """Let a pickle made before the ``lunar_demo`` import root load.
+
+    SB3's ``model.zip`` pickles the policy class and the feature extractor by module path
+    (``agents.algos``, ``agents.networks``). For the duration, each old name points at the
+    module that replaced it (only names nothing else holds); afterwards they are gone, so
+    ``import agents`` does not quietly start working.
+    """
+    import importlib
+    import sys
+
+    for name in ("lunar_demo.agents.algos", "lunar_demo.agents.networks"):
+        importlib.import_module(name)
+    added = []
+    for name, mod in list(sys.modules.items()):
+        old = name[len("lunar_demo."):] if name.startswith("lunar_demo.") else ""
+        if old.split(".")[0] in _OLD_ROOTS and old not in sys.modules:
+            sys.modules[old] = mod
+            added.append(old)
+    try:
+        yield
+    finally:
+        for old in added:
+            sys.modules.pop(old, None)
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
@@ -230,5 +262,5 @@ def list_agents(*roots: Path) -> dict[str, Path]:
 def shipped_agents_dir() -> Path:
     from importlib import resources
 
-    return Path(str(resources.files("assets").joinpath("agents")))
+    return Path(str(resources.files("lunar_demo.assets").joinpath("agents")))
 

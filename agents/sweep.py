@@ -340,7 +340,7 @@ def _plain(o: Any) -> Any:
 
 
 # ------------------------------------------------------------------ backends
-_PRELOAD = ["torch", "stable_baselines3", "agents.train", "agents.evaluate", "lunar_env.env"]
+_PRELOAD = ["torch", "stable_baselines3", "lunar_demo.agents.train", "lunar_demo.agents.evaluate", "lunar_env.env"]
 
 
 def _local_entry(fn: Callable[[dict], dict], job: dict[str, Any], conn) -> None:

@@ -39,11 +39,11 @@ import numpy as np
 import yaml
 from stable_baselines3.common.callbacks import BaseCallback
 
-from curricula import TRAIN_STAGES, load_stage
+from lunar_demo.curricula import TRAIN_STAGES, load_stage
 
 from .algos import ALGO_CLASSES, make_model, preset, transition_bytes
 from .metrics import EPISODE_KEYS, EpisodeStats
-from .store import atomic_save_model, atomic_write_text, git_revision, save_policy
+from .store import atomic_save_model, atomic_write_text, git_revision, old_module_paths, save_policy
 
 
 class TrainError(ValueError):
@@ -113,7 +113,7 @@ def _worker_env(stage: str, mode: str, small: bool, overrides: dict[str, Any]):
     import torch
 
     torch.set_num_threads(1)  # workers only step the env; the learner owns the cores
-    from curricula import make_env
+    from lunar_demo.curricula import make_env
 
     return make_env(stage, mode=mode, small=small, overrides=overrides or None)
 
@@ -145,7 +145,7 @@ def make_vec_env(spec: TrainSpec, stage: str, n_envs: int, normalize_reward: boo
         vec = SubprocVecEnv(fns, start_method="forkserver")
     else:
         # in-process env keeps Ctrl-C for the trainer: don't ignore SIGINT here
-        from curricula import make_env
+        from lunar_demo.curricula import make_env
 
         vec = DummyVecEnv([lambda: make_env(stage, mode=spec.mode, small=spec.small, overrides=ov)])
     vec = VecMonitor(vec)
@@ -343,7 +343,7 @@ def _check_memory(spec: TrainSpec, pcfg, resume: bool) -> None:
     clone = spec.bc_episodes > 0 and not resume
     if spec.algo != "dqn" and not clone:
         return
-    from curricula import make_env
+    from lunar_demo.curricula import make_env
 
     env = make_env(spec.stages[0], mode=spec.mode, small=spec.small, overrides=spec.overrides or None)
     per, t = transition_bytes(env.observation_space), env.cfg.max_steps
@@ -693,7 +693,7 @@ def _on_sigterm(signum, frame) -> None:
 
 
 def _resolved_config(spec: TrainSpec, preset_cfg) -> dict[str, Any]:
-    from curricula import load_stage
+    from lunar_demo.curricula import load_stage
     from lunar_env.config import to_dict
 
     ov = {"new_map_every": spec.new_map_every, **spec.overrides}
@@ -718,7 +718,7 @@ def check_run(spec: TrainSpec, resume: bool = False) -> tuple[TrainSpec, TrainSt
     Raises:
         TrainError, ConfigError: what is wrong and what to do, in one paragraph.
     """
-    from curricula import load_stage
+    from lunar_demo.curricula import load_stage
 
     out = Path(spec.out)
     ckpt, skipped = out / CHECKPOINT, []
@@ -807,8 +807,9 @@ def train(spec: TrainSpec, resume: bool = False, progress: Optional[Callable[[di
     try:
         if resume:
             try:
-                model = ALGO_CLASSES[spec.algo].load(ckpt / "model.zip", env=vec, device=spec.device,
-                                                     tensorboard_log=str(out / "tb"))
+                with old_module_paths():  # checkpoints from before the lunar_demo import root
+                    model = ALGO_CLASSES[spec.algo].load(ckpt / "model.zip", env=vec, device=spec.device,
+                                                         tensorboard_log=str(out / "tb"))
             except Exception as exc:  # noqa: BLE001 - SB3/torch raise many kinds on a bad file
                 raise TrainError(f"{ckpt / 'model.zip'} passed its checksums but does not load "
                                  f"({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}); "

@@ -42,7 +42,7 @@ def bench_case(mode: str, stage: str, steps: int, seed: int = 0, small: bool = F
     """Time ``steps`` random-action control steps of one env (auto-reset, same map)."""
     _pin_one_core()
     rss0 = _rss_mb()
-    from curricula import make_env
+    from lunar_demo.curricula import make_env
 
     rss_import = _rss_mb()
     env = make_env(stage, mode=mode, small=small, overrides=None if depth else {"depth": {"enabled": False}})
@@ -102,7 +102,7 @@ def _case_in_child(args: tuple) -> dict[str, Any]:
 
 def _make_env(stage: str, mode: str, seed: int):
     def thunk():
-        from curricula import make_env
+        from lunar_demo.curricula import make_env
 
         env = make_env(stage, mode=mode)
         env.reset(seed=seed)

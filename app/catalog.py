@@ -19,7 +19,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, Callable, Optional
 
-from agents.store import AgentError, list_agents, read_agent_info, shipped_agents_dir
+from lunar_demo.agents.store import AgentError, list_agents, read_agent_info, shipped_agents_dir
 
 from .bulletin import Bulletin
 
@@ -200,11 +200,11 @@ class AgentCatalog:
         """
         kind, folder = self.entry(label)
         if kind == "astar":
-            from agents.astar import PAPER_ASTAR, AStarAgent
+            from lunar_demo.agents.astar import PAPER_ASTAR, AStarAgent
 
             return AStarAgent(cfg=PAPER_ASTAR)
         if kind == "random":
-            from agents.evaluate import RandomAgent
+            from lunar_demo.agents.evaluate import RandomAgent
 
             return RandomAgent(seed)
         if kind == "teleop":
@@ -212,7 +212,7 @@ class AgentCatalog:
         import torch
 
         torch.set_num_threads(1)  # the playback's forward pass must not fight training for cores
-        from agents.store import load_policy
+        from lunar_demo.agents.store import load_policy
 
         return load_policy(Path(folder), *self.spaces, name=Path(folder).name)
 

@@ -15,7 +15,7 @@ from typing import Any, Optional
 
 import typer
 
-from curricula import TRAIN_STAGES
+from lunar_demo.curricula import TRAIN_STAGES
 
 app = typer.Typer(
     name="lunar-demo",
@@ -44,15 +44,15 @@ def _user_errors() -> tuple[type[BaseException], ...]:
 
     errors: list[type[BaseException]] = [UserError, ConfigError, TerrainError, FileNotFoundError]
     try:
-        from agents.imitation import CloneError
-        from agents.store import AgentError
-        from agents.train import TrainError
+        from lunar_demo.agents.imitation import CloneError
+        from lunar_demo.agents.store import AgentError
+        from lunar_demo.agents.train import TrainError
 
         errors += [AgentError, TrainError, CloneError]
     except ImportError:  # the agents' stack (torch) is not installed
         pass
     try:
-        from agents.astar import PlanningError
+        from lunar_demo.agents.astar import PlanningError
 
         errors.append(PlanningError)
     except ImportError:
@@ -116,7 +116,7 @@ def parse_hyper(algo: str, preset_name: str, items: list[str]) -> dict[str, Any]
     """``["ent_coef=0.05"]`` → preset field overrides; unknown fields fail with the valid ones."""
     import yaml
 
-    from agents.algos import preset
+    from lunar_demo.agents.algos import preset
 
     out: dict[str, Any] = {}
     for item in items:
@@ -217,7 +217,7 @@ def terrain(
     """Make a stage's height map (or read --dem FILE), print its statistics, write a preview."""
     if ctx.invoked_subcommand is not None:
         return
-    from curricula import load_stage
+    from lunar_demo.curricula import load_stage
     from lunar_env.preview import render_preview
     from lunar_env.stage_map import build_heightmap
 
@@ -274,7 +274,7 @@ def bench(
 ) -> None:
     """Control steps per second per mode and stage, cost of each part, memory, reset times;
     with --train, a training recipe's steps per second."""
-    from curricula import stage_names
+    from lunar_demo.curricula import stage_names
     from .bench import format_table, run_bench
 
     st = [s.strip() for s in stages.split(",") if s.strip()]
@@ -286,11 +286,11 @@ def bench(
     if bad:
         raise UserError(f"unknown mode(s) {', '.join(bad)}; use physics and/or kinematic")
     if train_:
-        from agents.train import training_throughput
+        from lunar_demo.agents.train import training_throughput
 
         hyper = parse_hyper("ppo", preset, hp)
         if init is not None:
-            from agents.evaluate import resolve_agent_path
+            from lunar_demo.agents.evaluate import resolve_agent_path
 
             init = resolve_agent_path(str(init))
         rows = []
@@ -343,7 +343,7 @@ def train(
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
 ) -> None:
     """Train PPO or DQN through curriculum stages; checkpoints, TensorBoard, Ctrl-C and SIGTERM save."""
-    from agents.train import TrainSpec, train as run_train
+    from lunar_demo.agents.train import TrainSpec, train as run_train
 
     if resume is not None:
         spec = TrainSpec(out=str(resume), command=f"lunar-demo train --resume {resume}")
@@ -377,7 +377,7 @@ def train(
             bc_expert=bc_expert, dagger_iters=dagger_iters,
             max_buffer_gb=max_buffer_gb,
         )
-    from agents.train import check_run
+    from lunar_demo.agents.train import check_run
 
     check_run(spec, resume=resume is not None)  # a bad folder, range or checkpoint fails before the bar shows
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
@@ -408,7 +408,7 @@ def train(
         try:
             summary = run_train(spec, resume=resume is not None, progress=on_progress)
         except KeyboardInterrupt as exc:
-            from agents.train import Terminated
+            from lunar_demo.agents.train import Terminated
 
             s = exc.args[0] if exc.args and isinstance(exc.args[0], dict) else {"out": spec.out}
             term = isinstance(exc, Terminated) or s.get("signal") == "SIGTERM"
@@ -439,7 +439,7 @@ _AGENT_HELP = ("a saved agent folder, a shipped agent's name, astar (the paper's
 
 def _check_actions(actions: Optional[str], greedy: Optional[bool]) -> Optional[str]:
     """--actions greedy|sampled|both, reconciled with --greedy/--sample (kept for old commands)."""
-    from agents.evaluate import ACTION_CHOICES
+    from lunar_demo.agents.evaluate import ACTION_CHOICES
 
     if actions is None:
         return None if greedy is None else ("greedy" if greedy else "sampled")
@@ -452,8 +452,8 @@ def _check_actions(actions: Optional[str], greedy: Optional[bool]) -> Optional[s
 
 def _check_agent_spec(spec: str, what: str = "--agent") -> None:
     """A bad agent name fails before any env is built, with the valid ones listed."""
-    from agents.evaluate import BUILTIN_AGENTS, resolve_agent_path
-    from agents.store import AgentError
+    from lunar_demo.agents.evaluate import BUILTIN_AGENTS, resolve_agent_path
+    from lunar_demo.agents.store import AgentError
 
     while spec.startswith("flatdepth+"):
         spec = spec[len("flatdepth+"):]
@@ -482,7 +482,7 @@ def eval_cmd(
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
 ) -> None:
     """Table 3's figures for one agent: success, path length, slip (measured and model), attitude."""
-    from agents.evaluate import evaluate, format_eval
+    from lunar_demo.agents.evaluate import evaluate, format_eval
 
     _check_mode(mode)
     acts = _check_actions(actions, greedy)
@@ -541,10 +541,10 @@ def compare(
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
 ) -> None:
     """Table 5: agents side by side on the test scenes, the paper's numbers beside ours."""
-    from agents.evaluate import compare as run_compare, format_compare
+    from lunar_demo.agents.evaluate import compare as run_compare, format_compare
 
     _check_mode(mode)
-    from curricula import stage_names
+    from lunar_demo.curricula import stage_names
 
     sts = _parse_stages(stage)
     bad = [s for s in sts if s not in stage_names()]
@@ -559,7 +559,7 @@ def compare(
                       actions=acts, workers=workers)
     detail = res.pop("_detail", None)
     if plot is not None:
-        from agents.plots import plot_compare
+        from lunar_demo.agents.plots import plot_compare
 
         res["plots"] = [str(p) for p in plot_compare(res, detail, plot, run)]
     _emit(res, as_json, format_compare(res) + ("\nplots: " + ", ".join(res["plots"]) if plot else ""))
@@ -579,7 +579,7 @@ def serve(
     seed: int = typer.Option(0, help="First episode seed."),
 ) -> None:
     """The browser lab: terrain, rover, lidar, depth, live training and safety metrics. Prints the URL."""
-    from app.serve import serve as run_serve
+    from lunar_demo.app.serve import serve as run_serve
 
     if mode not in ("kinematic", "physics"):
         raise UserError(f"unknown mode '{mode}'; use kinematic or physics")
@@ -601,7 +601,7 @@ def serve_bench(
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
 ) -> None:
     """Measure the lab: first view, scene updates/s and websocket bytes/s per client while training, memory."""
-    from app.serve_bench import format_report, run as run_bench
+    from lunar_demo.app.serve_bench import format_report, run as run_bench
 
     if client not in ("chromium", "websocket"):
         raise UserError(f"unknown client '{client}'; use chromium or websocket")
@@ -620,7 +620,7 @@ def soak(
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
 ) -> None:
     """Leave the lab serving with a websocket client: RSS over time, episodes, errors; exit 1 on growth > 10 % or any error."""
-    from app.soak import format_report, run as run_soak
+    from lunar_demo.app.soak import format_report, run as run_soak
 
     _check_mode(mode)
     res = run_soak(minutes=minutes, stage=stage, agent=agent, mode=mode, small=small, port=port, log=_log)
@@ -630,9 +630,9 @@ def soak(
 
 
 # ------------------------------------------------------------------------ sweep
-from app.sweep_cmd import register as _register_sweep  # noqa: E402 - the command's body lives there (issue 14)
+from lunar_demo.app.sweep_cmd import register as _register_sweep  # noqa: E402 - the command's body lives there (issue 14)
 
-_register_sweep(app, sys.modules[__name__])  # this module's UserError, also under `python -m app.cli`
+_register_sweep(app, sys.modules[__name__])  # this module's UserError, also under `python -m lunar_demo.app.cli`
 
 
 def main() -> None:

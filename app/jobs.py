@@ -122,7 +122,7 @@ class Jobs:
 
     def _copy(self, src: Path, dest: Path, name: str) -> None:
         """Write the copy in a hidden folder and rename it into place (never half an agent)."""
-        from agents.store import atomic_write_text
+        from lunar_demo.agents.store import atomic_write_text
 
         try:
             tmp = dest.with_name(f".{name}.tmp")
@@ -154,8 +154,8 @@ class Jobs:
         self._pool.submit(self._run_compare, task, stage_label, current)
 
     def _run_compare(self, task: dict[str, Any], stage_label: str, current: str) -> None:
-        from agents.evaluate import PAPER_TABLE5, run_episode
-        from agents.metrics import aggregate
+        from lunar_demo.agents.evaluate import PAPER_TABLE5, run_episode
+        from lunar_demo.agents.metrics import aggregate
         from lunar_env.env import LunarRoverEnv
 
         out: dict[str, Any] = {"agents": {}, "paths": {}, "planned": None, "missing": {}, "paper": PAPER_TABLE5,
@@ -196,6 +196,6 @@ class Jobs:
         label, folder = self.catalog.pick_policy(key, current)
         if folder is None:
             return f"no {key.upper()} agent yet: train one (Train tab, algorithm {key})"
-        from agents.store import load_policy
+        from lunar_demo.agents.store import load_policy
 
         return label, load_policy(folder, env.observation_space, env.action_space, name=folder.name)

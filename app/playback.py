@@ -26,8 +26,8 @@ from typing import Any, Callable, Optional
 
 import numpy as np
 
-from agents.agent import planned_path
-from agents.metrics import EpisodeStats
+from lunar_demo.agents.agent import planned_path
+from lunar_demo.agents.metrics import EpisodeStats
 from lunar_env.config import EnvConfig
 
 from .bulletin import Bulletin
@@ -351,7 +351,7 @@ class Playback:
         path = planned_path(self.agent)
         self._path_src = path
         if path is None and self.show_astar:
-            from agents.astar import PlanningError, plan
+            from lunar_demo.agents.astar import PlanningError, plan
 
             try:
                 path = plan(self.env.hm, self.env.state_rover.position[:2], self.env.goal).waypoints

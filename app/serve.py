@@ -117,7 +117,7 @@ def _make_session(stage: Optional[str], agent: str, dem: Optional[Path], runs_di
         session.preload_agent()
     except BaseException as exc:
         session.close()
-        from agents.store import AgentError
+        from lunar_demo.agents.store import AgentError
 
         if isinstance(exc, AgentError):
             raise AgentError(f"--agent {agent}: {exc}. The lab did not start: pick another agent "
@@ -150,7 +150,7 @@ def _stage_dem(dem, seed: int):
     """A read DEM made rover-scale as scene3 does: ≤ 1 km, 0.5 m cells, procedural detail on a coarse DEM."""
     import dataclasses
 
-    from curricula import load_stage
+    from lunar_demo.curricula import load_stage
     from lunar_env.procedural import add_detail
     from lunar_env.stage_map import dem_to_stage
 

@@ -87,7 +87,7 @@ def run(stage: str = "scene2", dem: Optional[Path] = None, train: bool = True, s
     shots = Path(shots or tempfile.mkdtemp(prefix="serve-bench-"))
     shots.mkdir(parents=True, exist_ok=True)
     runs = Path(tempfile.mkdtemp(prefix="serve-bench-runs-"))
-    cmd = [sys.executable, "-m", "app.cli", "serve", "--port", str(port), "--runs-dir", str(runs), "--agent", agent]
+    cmd = [sys.executable, "-m", "lunar_demo.app.cli", "serve", "--port", str(port), "--runs-dir", str(runs), "--agent", agent]
     cmd += ["--dem", str(dem)] if dem is not None else ["--stage", stage]
     res: dict[str, Any] = {
         "stage": stage if dem is None else f"dem:{Path(dem).name}", "agent": agent,

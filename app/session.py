@@ -24,7 +24,7 @@ import math
 from pathlib import Path
 from typing import Any, Optional
 
-from curricula import TRAIN_STAGES
+from lunar_demo.curricula import TRAIN_STAGES
 from lunar_env.config import ConfigError, EnvConfig, merge_overrides, validate
 
 from . import playback as pb
@@ -58,7 +58,7 @@ class LabSession:
     def __init__(self, stage: str = "scene2", agent: str = "auto", mode: str = "physics", small: bool = False,
                  dem=None, runs_dir: Path | str = "runs/serve", rate_hz: float = 20.0, seed: int = 0,
                  map_seed: Optional[int] = 0, trainer=None) -> None:
-        from curricula import stage_names
+        from lunar_demo.curricula import stage_names
         from lunar_env.env import LunarRoverEnv
 
         self.small = bool(small)
@@ -153,7 +153,7 @@ class LabSession:
 
     # ================================================================ stages
     def _stage_config(self, stage: str) -> EnvConfig:
-        from curricula import load_stage
+        from lunar_demo.curricula import load_stage
 
         if stage == DEM_STAGE:
             # A loaded DEM drives with scene3's task (the paper's real-terrain stage), the

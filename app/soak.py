@@ -40,7 +40,7 @@ def run(minutes: float = 60.0, stage: str = "scene1", agent: str = "auto", mode:
     every_s = float(every_s) if every_s else min(30.0, max(2.0, total_s / 12.0))
     baseline_at = 60.0 if total_s >= 120.0 else total_s / 2.0
     runs = Path(tempfile.mkdtemp(prefix="soak-runs-"))
-    cmd = [sys.executable, "-m", "app.cli", "serve", "--port", str(port), "--runs-dir", str(runs), "--agent", agent,
+    cmd = [sys.executable, "-m", "lunar_demo.app.cli", "serve", "--port", str(port), "--runs-dir", str(runs), "--agent", agent,
            "--stage", stage, "--mode", mode] + (["--small"] if small else [])
     res: dict[str, Any] = {"command": "lunar-demo " + " ".join(cmd[3:]), "minutes": float(minutes),
                            "baseline_at_s": baseline_at, "max_growth": max_growth, "samples": [], "errors": [],

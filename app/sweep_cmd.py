@@ -11,17 +11,17 @@ from typing import Any, Optional
 
 import typer
 
-_CLI: Optional[ModuleType] = None  # the module that registered us (app.cli, or __main__ under python -m app.cli)
+_CLI: Optional[ModuleType] = None  # the module that registered us (lunar_demo.app.cli, or __main__ under python -m lunar_demo.app.cli)
 
 
 def _cli() -> ModuleType:
-    """app.cli's helpers and its UserError: from the registering module itself, so that under
-    ``python -m app.cli`` our errors are the class its ``main`` maps to exit status 2."""
+    """The CLI module's helpers and its UserError: from the registering module itself, so that under
+    ``python -m lunar_demo.app.cli`` our errors are the class its ``main`` maps to exit status 2."""
     if _CLI is not None:
         return _CLI
-    import app.cli
+    from lunar_demo.app import cli
 
-    return app.cli
+    return cli
 
 _GRID_HELP = ("Swept values, name=v1,v2,… (repeatable; every combination runs). A name is an env setting as "
               "--set spells it (reward.alpha_s; a unique last part such as alpha_s works too) or a preset "
@@ -40,7 +40,7 @@ def _value(kind: str, name: str, text: str, algo: str, preset_name: str, flag: s
     node: Any = parse_settings([f"{name}={text}"])
     for part in name.split("."):
         node = node[part]
-    from agents.sweep import env_default
+    from lunar_demo.agents.sweep import env_default
 
     default = env_default(name)
     if isinstance(default, float) and isinstance(node, int) and not isinstance(node, bool):
@@ -52,7 +52,7 @@ def _value(kind: str, name: str, text: str, algo: str, preset_name: str, flag: s
 
 def parse_grid(items: list[str], algo: str, preset_name: str) -> tuple[dict[str, list[Any]], dict[str, str]]:
     """``["reward.alpha_s=0,0.5,1"]`` → ``({"reward.alpha_s": [0.0, 0.5, 1.0]}, {"reward.alpha_s": "env"})``."""
-    from agents.sweep import SweepError, resolve_name
+    from lunar_demo.agents.sweep import SweepError, resolve_name
 
     UserError = _cli().UserError
 
@@ -83,7 +83,7 @@ def parse_grid(items: list[str], algo: str, preset_name: str) -> tuple[dict[str,
 
 def parse_search(items: list[str], algo: str, preset_name: str):
     """``["reward.alpha_s=0:2"]`` → ``({"reward.alpha_s": Range(0.0, 2.0)}, {"reward.alpha_s": "env"})``."""
-    from agents.sweep import Range, SweepError, env_default, resolve_name
+    from lunar_demo.agents.sweep import Range, SweepError, env_default, resolve_name
 
     UserError = _cli().UserError
 
@@ -102,7 +102,7 @@ def parse_search(items: list[str], algo: str, preset_name: str):
         except SweepError as exc:
             raise UserError(f"--search {item}: {exc}") from None
         if kind == "hp":
-            from agents.algos import preset
+            from lunar_demo.agents.algos import preset
 
             default = getattr(preset(algo, preset_name), full)
         else:
@@ -157,11 +157,11 @@ def sweep(
 ) -> None:
     """What-if sweep: a train + held-out eval per trial over a grid or search of env settings and
     hyperparameters, on an Optuna study (resumable; `optuna-dashboard STORAGE` shows it)."""
-    from agents.sweep import BACKENDS, OBJECTIVES, SweepError, SweepSpec, check_ray_address, format_sweep, run_sweep
+    from lunar_demo.agents.sweep import BACKENDS, OBJECTIVES, SweepError, SweepSpec, check_ray_address, format_sweep, run_sweep
     cli = _cli()
     UserError, _check_mode, _emit, _log, _split = cli.UserError, cli._check_mode, cli._emit, cli._log, cli._split
     parse_hyper, parse_settings = cli.parse_hyper, cli.parse_settings
-    from curricula import stage_names
+    from lunar_demo.curricula import stage_names
 
     st = _split(stages)
     valid = stage_names()
@@ -195,7 +195,7 @@ def sweep(
         raise UserError(f"{', '.join(clash)} is both swept and fixed (--set/--hp); drop one of them")
     init_path = ""
     if init is not None:
-        from agents.evaluate import resolve_agent_path
+        from lunar_demo.agents.evaluate import resolve_agent_path
 
         init_path = str(resolve_agent_path(str(init)).resolve())
     if backend == "ray":
@@ -266,7 +266,7 @@ def sweep(
     run = res.pop("run")
     plots = []
     if plot is not None:
-        from agents.sweep import plot_sweep
+        from lunar_demo.agents.sweep import plot_sweep
 
         plots = [str(p) for p in plot_sweep(res, plot)]
     if as_json:  # exactly the report's fields (issue 14); the rest goes to stderr

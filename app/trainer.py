@@ -63,7 +63,7 @@ def train_worker(spec_fields: dict[str, Any], queue, stop_event) -> None:
     except (AttributeError, OSError):
         pass
     try:
-        from agents.train import TrainSpec, train
+        from lunar_demo.agents.train import TrainSpec, train
 
         fields = dict(spec_fields)
         resume = bool(fields.pop("resume", False))

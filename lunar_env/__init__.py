@@ -7,4 +7,4 @@ Importing this package registers the Gymnasium id ``LunarRover-v0``:
 from gymnasium.envs.registration import register, registry
 
 if "LunarRover-v0" not in registry:
-    register(id="LunarRover-v0", entry_point="curricula:make_env")
+    register(id="LunarRover-v0", entry_point="lunar_demo.curricula:make_env")

@@ -68,7 +68,7 @@ SLIP_ANGLE_MIN_SPEED = 0.05  # [m/s] below this horizontal body speed, β is def
 
 def urdf_path() -> str:
     """Filesystem path of the packaged rover URDF (works from an installed copy too)."""
-    ref = resources.files("assets").joinpath(*URDF_RESOURCE)
+    ref = resources.files("lunar_demo.assets").joinpath(*URDF_RESOURCE)
     if not ref.is_file():
         raise FileNotFoundError(
             f"rover URDF {'/'.join(URDF_RESOURCE)} is missing from the 'assets' package at {ref}; "

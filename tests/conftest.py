@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from curricula import load_stage
+from lunar_demo.curricula import load_stage
 from lunar_env.env import LunarRoverEnv
 from lunar_env.terrain import HeightMap, Provenance, flat, from_function
 

@@ -16,12 +16,12 @@ import pytest
 import torch as th
 from typer.testing import CliRunner
 
-from curricula import make_env as stage_env
-from agents.algos import preset
-from agents.networks import LightExtractor, PaperExtractor
-from agents.store import AgentError, load_policy
-from agents.train import TrainError, TrainSpec, train
-from app.cli import app
+from lunar_demo.curricula import make_env as stage_env
+from lunar_demo.agents.algos import preset
+from lunar_demo.agents.networks import LightExtractor, PaperExtractor
+from lunar_demo.agents.store import AgentError, load_policy
+from lunar_demo.agents.train import TrainError, TrainSpec, train
+from lunar_demo.app.cli import app
 
 runner = CliRunner()
 ROOT = Path(__file__).resolve().parents[1]
@@ -63,7 +63,7 @@ def _spec(tmp_path, name, **kw):
 def test_ppo_paper_preset_has_two_learning_rates(tmp_path):
     s = train(_spec(tmp_path, "p", preset="paper", timesteps=128, network="light"))
     assert s["timesteps"] >= 128
-    from agents.algos import ALGO_CLASSES
+    from lunar_demo.agents.algos import ALGO_CLASSES
 
     model = ALGO_CLASSES["ppo"].load(tmp_path / "p" / "checkpoint" / "model.zip", device="cpu")
     lrs = sorted(g["lr"] for g in model.policy.optimizer.param_groups)
@@ -88,7 +88,7 @@ def test_train_via_cli_and_roundtrip(tmp_path, algo):
     cfg = (out / "config.yaml").read_text()
     assert "git_revision" in cfg and "alpha_s" in cfg and "lunar-demo train" in cfg
     # reload: same greedy actions as the trained model on the same observations
-    from agents.algos import ALGO_CLASSES
+    from lunar_demo.agents.algos import ALGO_CLASSES
 
     full = ALGO_CLASSES[algo].load(out / "checkpoint" / "model.zip", device="cpu")
     env = stage_env("scene1", small=True)
@@ -114,7 +114,7 @@ def test_train_via_cli_and_roundtrip(tmp_path, algo):
 
 
 def test_bad_hyperparameter_override_is_refused_with_the_valid_names(tmp_path):
-    base = [sys.executable, "-m", "app.cli", "train", "--stages", "scene1", "--small", "--timesteps", "10",
+    base = [sys.executable, "-m", "lunar_demo.app.cli", "train", "--stages", "scene1", "--small", "--timesteps", "10",
             "--out", str(tmp_path / "h"), "--hp"]
     p = subprocess.run(base + ["ent_coeff=0.1"], capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert p.returncode == 2 and "ent_coeff" in p.stderr and "ent_coef," in p.stderr and "Traceback" not in p.stderr
@@ -122,7 +122,7 @@ def test_bad_hyperparameter_override_is_refused_with_the_valid_names(tmp_path):
     assert p.returncode == 2 and "name=value" in p.stderr
     p = subprocess.run(base + ["n_epochs=many"], capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert p.returncode == 2 and "expected int" in p.stderr
-    from app.cli import parse_hyper
+    from lunar_demo.app.cli import parse_hyper
 
     assert parse_hyper("ppo", "fast", ["actor_lr=1e-4", "n_steps=512", "separate_networks=true"]) == {
         "actor_lr": 1e-4, "n_steps": 512, "separate_networks": True}
@@ -198,7 +198,7 @@ EVAL_FIELDS = {"agent", "stage", "episodes", "seed", "success_rate", "path_lengt
 
 
 def test_eval_json_fields_clean_stdout_and_exit_codes(tmp_path):
-    cmd = [sys.executable, "-m", "app.cli", "eval", "--agent", "random", "--stage", "scene1", "--small",
+    cmd = [sys.executable, "-m", "lunar_demo.app.cli", "eval", "--agent", "random", "--stage", "scene1", "--small",
            "--episodes", "2", "--json"]
     p = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert p.returncode == 0, p.stderr
@@ -206,13 +206,13 @@ def test_eval_json_fields_clean_stdout_and_exit_codes(tmp_path):
     assert EVAL_FIELDS <= set(res)
     assert res["episodes"] == 2 and 0.0 <= res["success_rate"] <= 1.0
     assert sum(res["failures"].values()) + round(res["success_rate"] * 2) == 2
-    bad = subprocess.run([sys.executable, "-m", "app.cli", "eval", "--agent", str(tmp_path), "--stage", "scene1"],
+    bad = subprocess.run([sys.executable, "-m", "lunar_demo.app.cli", "eval", "--agent", str(tmp_path), "--stage", "scene1"],
                          capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert bad.returncode == 2 and "agent.json" in bad.stderr and "Traceback" not in bad.stderr
 
 
 def test_same_seeds_same_tasks_for_every_agent():
-    from agents.evaluate import evaluate
+    from lunar_demo.agents.evaluate import evaluate
 
     a = evaluate("random", "scene2", episodes=3, seed=5, mode="kinematic", small=True, record_paths=True)
     b = evaluate("astar", "scene2", episodes=3, seed=5, mode="kinematic", small=True, record_paths=True)
@@ -226,7 +226,7 @@ def test_same_seeds_same_tasks_for_every_agent():
 def test_ctrl_c_saves_and_exits_cleanly(tmp_path):
     out = tmp_path / "int"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "app.cli", "train", "--stages", "scene1", "--small", "--timesteps", "200000",
+        [sys.executable, "-m", "lunar_demo.app.cli", "train", "--stages", "scene1", "--small", "--timesteps", "200000",
          "--n-envs", "2", "--out", str(out)],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from curricula import make_env as stage_env
-from agents.astar import (
+from lunar_demo.curricula import make_env as stage_env
+from lunar_demo.agents.astar import (
     AStarAgent,
     PlanningError,
     TraversabilityConfig,

@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from curricula import make_env as stage_env
-from agents.agent import Agent
-from agents.astar import PAPER_ASTAR, SAFE_ASTAR, AStarAgent, TraversabilityConfig, plan
-from agents.baselines import (
+from lunar_demo.curricula import make_env as stage_env
+from lunar_demo.agents.agent import Agent
+from lunar_demo.agents.astar import PAPER_ASTAR, SAFE_ASTAR, AStarAgent, TraversabilityConfig, plan
+from lunar_demo.agents.baselines import (
     LocalPlannerAgent,
     LocalPlannerConfig,
     StraightAgent,
@@ -18,7 +18,7 @@ from agents.baselines import (
     local_decision,
     steer_action,
 )
-from agents.evaluate import RandomAgent, evaluate, make_agent
+from lunar_demo.agents.evaluate import RandomAgent, evaluate, make_agent
 from lunar_env.config import RewardConfig
 from lunar_env.env import ACTIONS
 from lunar_env.procedural import crater_profile

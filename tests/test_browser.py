@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.browser import LabPage, canvas_report, launch, unavailable
+from lunar_demo.app.browser import LabPage, canvas_report, launch, unavailable
 
 pytestmark = [
     pytest.mark.browser,
@@ -64,7 +64,7 @@ def shot(page: LabPage, folder: Path, name: str) -> str:
 def lab(tmp_path_factory):
     runs = tmp_path_factory.mktemp("serve-runs")
     # --host given: visitors watch, only the operator token may change things.
-    cmd = [sys.executable, "-m", "app.cli", "serve", "--host", "127.0.0.1", "--port", "8765", "--runs-dir", str(runs),
+    cmd = [sys.executable, "-m", "lunar_demo.app.cli", "serve", "--host", "127.0.0.1", "--port", "8765", "--runs-dir", str(runs),
            "--agent", "astar"]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=open(runs / "stderr.log", "w"), text=True,
                             bufsize=1)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from curricula import STAGES, load_stage, stage_names
+from lunar_demo.curricula import STAGES, load_stage, stage_names
 from lunar_env.config import ConfigError, EnvConfig
 
 # SPEC "Curriculum" table (paper Table 2 and §5.1, §5.3).

@@ -640,7 +640,7 @@ def test_pds3_pointer_outside_the_label_folder_is_refused(tmp_path):
     (tiles / "T.LBL").write_text(_pds_label(3, 3, "LSB_INTEGER", 16, pointer='"../../../../../../../../etc/passwd"'))
     from typer.testing import CliRunner
 
-    from app.cli import app
+    from lunar_demo.app.cli import app
 
     res = CliRunner().invoke(app, ["terrain", "--dem", str(tiles / "T.LBL")])
     assert isinstance(res.exception, DemError) and "outside the label's folder" in str(res.exception)
@@ -664,7 +664,7 @@ def test_absurd_cell_sizes_are_refused(tmp_path, cell):
         read_dem(f)
     with pytest.raises(DemError, match="1 mm to 100 km"):
         read_dem(SHOEMAKER if SHOEMAKER.is_file() else f, cell_m=cell)
-    r = subprocess.run([sys.executable, "-c", "from app.cli import main; main()", "terrain", "--dem", str(f)],
+    r = subprocess.run([sys.executable, "-c", "from lunar_demo.app.cli import main; main()", "terrain", "--dem", str(f)],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2, r.stderr
     assert "1 mm to 100 km" in r.stderr and "Traceback" not in r.stderr

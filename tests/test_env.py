@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 import lunar_env  # noqa: F401  (registers LunarRover-v0)
-from curricula import STAGES
-from curricula import make_env as stage_env
+from lunar_demo.curricula import STAGES
+from lunar_demo.curricula import make_env as stage_env
 from lunar_env.config import ConfigError
 from lunar_env.env import ACTIONS, LunarRoverEnv
 from lunar_env.terrain import TerrainError, flat
@@ -241,7 +241,7 @@ def test_configure_applies_at_next_reset(flat_map):
 def test_a_new_stage_config_switches_the_map_at_reset():
     """Curriculum promotion (configure through env_method) and the lab (reset options) both
     hand the env a whole config; a new stage forgets the fixed map seed of the old one."""
-    from curricula import load_stage
+    from lunar_demo.curricula import load_stage
 
     env = stage_env("scene1", small=True, map_seed=5)
     env.reset(seed=0)

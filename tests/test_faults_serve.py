@@ -26,7 +26,7 @@ from pathlib import Path
 import msgspec
 import pytest
 
-from agents.store import shipped_agents_dir
+from lunar_demo.agents.store import shipped_agents_dir
 from tests.test_viewer import RawClient, guarded_viewer, session, wait_until  # noqa: F401 - fixtures
 
 viser = pytest.importorskip("viser")
@@ -34,12 +34,12 @@ viser = pytest.importorskip("viser")
 ALPHA = "α_s (Eq. 3 safety weight)"
 CAMERA = {"type": "ViewerCameraMessage", "wxyz": [1, 0, 0, 0], "position": [0, 0, 5], "fov": 1.0, "near": 0.01,
           "far": 1000.0, "image_height": 600, "image_width": 800, "look_at": [0, 0, 0], "up_direction": [0, 0, 1]}
-CLI = [sys.executable, "-c", "from app.cli import main; main()"]
+CLI = [sys.executable, "-c", "from lunar_demo.app.cli import main; main()"]
 
 
 @pytest.fixture
 def local_viewer(session):
-    from app.viewer import LabViewer
+    from lunar_demo.app.viewer import LabViewer
 
     v = LabViewer(session, port=0)  # no --host: local mode
     session.start()
@@ -176,7 +176,7 @@ def test_a_dns_rebinding_page_only_watches_a_local_lab_and_is_told_so(local_view
     (None, None, False),
 ])
 def test_the_local_lab_admits_only_its_own_address(host, origin, ok):
-    from app.access import Handshake, local_origin_ok
+    from lunar_demo.app.access import Handshake, local_origin_ok
 
     assert local_origin_ok(Handshake(host=host, origin=origin), 8080)[0] is ok
     assert local_origin_ok(None, 8080)[0] is False  # no handshake (viser changed): fail closed
@@ -198,7 +198,7 @@ def test_a_refused_cross_origin_visitor_is_not_told_it_is_the_operator(local_vie
 
 def test_wrong_tokens_back_off(guarded_viewer, session):
     """Issue 12, Security 5: after a few wrong tokens even the right one waits."""
-    from app.access import Backoff
+    from lunar_demo.app.access import Backoff
 
     v = guarded_viewer
     v.access.backoff = Backoff(free=2, base_s=3.0, max_s=3.0)
@@ -249,7 +249,7 @@ MALFORMED = [
 
 def test_malformed_messages_are_skipped_without_tracebacks(local_viewer, session, capfd, caplog, monkeypatch):
     """Issue 12, Security 3: each one printed a traceback and dropped the connection."""
-    from app import access
+    from lunar_demo.app import access
 
     BAD_MESSAGES = access.BadMessageLog()  # a fresh interval: client ids restart at 0 on every server
     monkeypatch.setattr(access, "BAD_MESSAGES", BAD_MESSAGES)
@@ -334,7 +334,7 @@ class SilentClient:
     def _pump(self, data: bytes) -> None:
         from websockets.frames import Frame, Opcode
 
-        from app.browser import decode_frame
+        from lunar_demo.app.browser import decode_frame
 
         self.proto.receive_data(data)
         for ev in self.proto.events_received():
@@ -369,7 +369,7 @@ def test_clients_that_never_read_do_not_grow_the_servers_memory(guarded_viewer, 
     client that does not answer pings (20 s + 20 s), and refusals are notified once per
     browser per interval, not once per message.
     """
-    from app.access import ViserAdapter
+    from lunar_demo.app.access import ViserAdapter
 
     v = guarded_viewer
     adapter = ViserAdapter(v.server)
@@ -413,7 +413,7 @@ def test_the_viser_internals_the_adapter_reads_are_there(server):
     """Fails when a viser upgrade moves what app.access.ViserAdapter reads (pin viser, or update the adapter)."""
     from viser.infra import _infra
 
-    from app.access import ViserAdapter, install_message_guard
+    from lunar_demo.app.access import ViserAdapter, install_message_guard
 
     a = ViserAdapter(server)
     assert a.missing() == []
@@ -457,7 +457,7 @@ def test_soak_two_minutes_passes(tmp_path):
 
 def test_soak_counts_episodes_and_fails_on_errors(tmp_path):
     """The verdict's inputs (the server's log lines), and a soak whose server cannot start exits 1."""
-    from app import soak
+    from lunar_demo.app import soak
 
     lines = ["12:00:00 INFO episode 1 (A* (planner)) reached the goal after 56 steps",
              "12:00:01 ERROR playback tick failed", "Traceback (most recent call last):",

@@ -19,10 +19,10 @@ from pathlib import Path
 
 import pytest
 
-from agents.train import TrainSpec, train
+from lunar_demo.agents.train import TrainSpec, train
 
 ROOT = Path(__file__).resolve().parents[1]
-CLI = [sys.executable, "-m", "app.cli"]
+CLI = [sys.executable, "-m", "lunar_demo.app.cli"]
 
 
 def _spec(out: Path, **kw) -> TrainSpec:
@@ -131,7 +131,7 @@ def test_kill_9_of_train_then_resume(tmp_path):
 
 
 def test_the_lab_training_worker_survives_kill_9_and_resumes(tmp_path):
-    from app.trainer import TrainingManager
+    from lunar_demo.app.trainer import TrainingManager
 
     tr = TrainingManager(tmp_path / "runs")
     run = tr.start("ppo", "fast", 2000, ["scene1"], small=True, n_envs=1)
@@ -247,8 +247,8 @@ def test_the_cli_refuses_what_the_browser_forbids(tmp_path, args, words):
 
 
 def test_one_table_feeds_the_env_config_the_lab_and_the_browser():
-    from app import session
-    from curricula import load_stage, stage_names
+    from lunar_demo.app import session
+    from lunar_demo.curricula import load_stage, stage_names
     from lunar_env import settings
     from lunar_env.config import ConfigError, EnvConfig, merge_overrides, validate
 
@@ -271,7 +271,7 @@ def test_one_table_feeds_the_env_config_the_lab_and_the_browser():
         assert c["label"] and c["help"]
         if c["kind"] != "dropdown":
             assert c["lo"] < c["hi"] and c["step"] > 0
-    from app.trainer import MAX_TIMESTEPS
+    from lunar_demo.app.trainer import MAX_TIMESTEPS
 
     assert MAX_TIMESTEPS == controls["timesteps"]["hi"]
     paper = settings.paper_values()

@@ -8,8 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from curricula import TRAIN_STAGES, load_stage
-from curricula import make_env as stage_env
+from lunar_demo.curricula import TRAIN_STAGES, load_stage
+from lunar_demo.curricula import make_env as stage_env
 from lunar_env.config import ConfigError
 from lunar_env.env import LunarRoverEnv
 from lunar_env.procedural import hazard_course
@@ -135,7 +135,7 @@ def test_every_task_connected_and_on_the_course(small):
 
 
 def test_astar_arrives_where_driving_straight_fails():
-    from agents.evaluate import evaluate
+    from lunar_demo.agents.evaluate import evaluate
 
     res = evaluate("astar", "hazards", episodes=6, seed=1000, mode="kinematic", small=True)
     assert res["success_rate"] >= 5 / 6

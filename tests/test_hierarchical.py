@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from curricula import make_env as stage_env
-from agents.evaluate import make_agent
-from agents.hierarchical import WaypointPolicyAgent, project_onto_path
+from lunar_demo.curricula import make_env as stage_env
+from lunar_demo.agents.evaluate import make_agent
+from lunar_demo.agents.hierarchical import WaypointPolicyAgent, project_onto_path
 
 from .conftest import goal_seeker, make_env
 from .test_astar import gap_wall_map

@@ -12,11 +12,11 @@ import pytest
 from stable_baselines3.common.vec_env import DummyVecEnv
 from typer.testing import CliRunner
 
-from curricula import make_env as stage_env
-from agents.algos import make_model, preset
-from agents.imitation import CloneConfig, CloneError, clone_policy, collect_demonstrations, merge_demonstrations
-from agents.store import load_policy, read_agent_info
-from app.cli import app
+from lunar_demo.curricula import make_env as stage_env
+from lunar_demo.agents.algos import make_model, preset
+from lunar_demo.agents.imitation import CloneConfig, CloneError, clone_policy, collect_demonstrations, merge_demonstrations
+from lunar_demo.agents.store import load_policy, read_agent_info
+from lunar_demo.app.cli import app
 from lunar_env.env import ACTIONS
 
 runner = CliRunner()
@@ -114,7 +114,7 @@ def test_train_cli_clones_then_trains_and_records_it(tmp_path):
     agent = load_policy(out, e.observation_space, e.action_space)
     assert float(agent.model.policy.features_extractor.state_gain[0]) == 10.0
     e.close()
-    p = subprocess.run([sys.executable, "-m", "app.cli", "train", "--stages", "scene1", "--small", "--timesteps", "64",
+    p = subprocess.run([sys.executable, "-m", "lunar_demo.app.cli", "train", "--stages", "scene1", "--small", "--timesteps", "64",
                         "--n-envs", "1", "--out", str(tmp_path / "ft"), "--init", str(out)],
                        capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert p.returncode == 2 and "--hp heading_gain=10" in p.stderr and "Traceback" not in p.stderr, p.stderr
@@ -122,7 +122,7 @@ def test_train_cli_clones_then_trains_and_records_it(tmp_path):
 
 
 def test_train_cli_refuses_cloning_into_dqn(tmp_path):
-    p = subprocess.run([sys.executable, "-m", "app.cli", "train", "--algo", "dqn", "--stages", "scene1", "--small",
+    p = subprocess.run([sys.executable, "-m", "lunar_demo.app.cli", "train", "--algo", "dqn", "--stages", "scene1", "--small",
                         "--timesteps", "100", "--out", str(tmp_path / "d"), "--bc-episodes", "2"],
                        capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert p.returncode == 2 and "PPO" in p.stderr and "dqn" in p.stderr and "Traceback" not in p.stderr
@@ -147,7 +147,7 @@ def test_clone_only_run_makes_an_agent_without_rl(tmp_path):
     (["--algo", "dqn", "--stages", "scene1", "--hp", "buffer_size=1000000"], "replay buffer"),
 ])
 def test_runs_that_would_not_fit_in_memory_are_refused_before_anything_is_written(tmp_path, extra, says):
-    p = subprocess.run([sys.executable, "-m", "app.cli", "train", "--timesteps", "100", "--out", str(tmp_path / "m"),
+    p = subprocess.run([sys.executable, "-m", "lunar_demo.app.cli", "train", "--timesteps", "100", "--out", str(tmp_path / "m"),
                         *extra], capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert p.returncode == 2 and says in p.stderr and "--max-buffer-gb" in p.stderr and "Traceback" not in p.stderr
     assert not (tmp_path / "m").exists()
@@ -159,7 +159,7 @@ def test_ctrl_c_while_cloning_exits_cleanly_and_says_there_is_nothing_to_resume(
     import time
 
     out = tmp_path / "int"
-    p = subprocess.Popen([sys.executable, "-m", "app.cli", "train", "--stages", "scene1", "--small", "--timesteps", "0",
+    p = subprocess.Popen([sys.executable, "-m", "lunar_demo.app.cli", "train", "--stages", "scene1", "--small", "--timesteps", "0",
                           "--n-envs", "2", "--out", str(out), "--bc-episodes", "2000", "--max-buffer-gb", "20"],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
                          env={**os.environ, "COLUMNS": "200"})
@@ -217,7 +217,7 @@ def test_train_cli_dagger_with_the_local_expert_records_its_rounds(tmp_path):
 
 
 def test_an_unknown_expert_is_refused_before_anything_is_written(tmp_path):
-    p = subprocess.run([sys.executable, "-m", "app.cli", "train", "--stages", "scene1", "--small", "--timesteps", "0",
+    p = subprocess.run([sys.executable, "-m", "lunar_demo.app.cli", "train", "--stages", "scene1", "--small", "--timesteps", "0",
                         "--out", str(tmp_path / "x"), "--bc-episodes", "2", "--bc-expert", "oracle"],
                        capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert p.returncode == 2 and "astar, local" in p.stderr and "Traceback" not in p.stderr, p.stderr

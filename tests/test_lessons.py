@@ -4,10 +4,10 @@ from pathlib import Path
 
 import pytest
 
-from agents.evaluate import BUILTIN_AGENTS
-from app.lessons import LessonError, load_lessons, parse_lesson
-from app.session import SETTINGS
-from curricula import stage_names
+from lunar_demo.agents.evaluate import BUILTIN_AGENTS
+from lunar_demo.app.lessons import LessonError, load_lessons, parse_lesson
+from lunar_demo.app.session import SETTINGS
+from lunar_demo.curricula import stage_names
 
 SHIPPED = Path(__file__).resolve().parents[1] / "assets" / "agents"
 

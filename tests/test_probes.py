@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from curricula import make_env as stage_env
-from agents.probes import FlatDepthAgent, flat_ground_depth
+from lunar_demo.curricula import make_env as stage_env
+from lunar_demo.agents.probes import FlatDepthAgent, flat_ground_depth
 from lunar_env.terrain import flat
 
 
@@ -51,8 +51,8 @@ def test_flatdepth_agents_resolve_and_evaluate_through_the_cli():
 
     from typer.testing import CliRunner
 
-    from agents.evaluate import make_agent, stochastic_policy
-    from app.cli import app
+    from lunar_demo.agents.evaluate import make_agent, stochastic_policy
+    from lunar_demo.app.cli import app
 
     env = stage_env("scene1", small=True)
     agent = make_agent("flatdepth+ppo_scene1", env, greedy=True)

@@ -321,7 +321,7 @@ def test_fast_matches_bullet_on_rough_terrain(bullet):
 @pytest.mark.slow
 def test_fast_matches_bullet_on_scene2(bullet):
     # The acceptance check: 200 random poses on the real scene2 recipe.
-    from curricula import load_stage
+    from lunar_demo.curricula import load_stage
     from lunar_env.stage_map import build_heightmap
 
     hm = build_heightmap(load_stage("scene2").terrain, 7)

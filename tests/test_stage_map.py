@@ -6,8 +6,8 @@ import shutil
 
 import pytest
 
-from curricula import load_stage
-from curricula import make_env as stage_env
+from lunar_demo.curricula import load_stage
+from lunar_demo.curricula import make_env as stage_env
 from lunar_env.config import TerrainConfig
 from lunar_env.env import LunarRoverEnv
 from lunar_env.stage_map import build_heightmap, check_fits, dem_to_stage

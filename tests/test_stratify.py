@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from agents.evaluate import evaluate
-from agents.stratify import (
+from lunar_demo.agents.evaluate import evaluate
+from lunar_demo.agents.stratify import (
     CLEAR,
     HAZARD,
     corridor_max_slope,
@@ -124,7 +124,7 @@ def test_evaluate_records_strata_and_pairs_agents():
 
 # ------------------------------------------------------------------------ CLI
 def cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "app.cli", *args], capture_output=True, text=True, cwd=ROOT,
+    return subprocess.run([sys.executable, "-m", "lunar_demo.app.cli", *args], capture_output=True, text=True, cwd=ROOT,
                           timeout=600)
 
 

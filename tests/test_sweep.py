@@ -16,9 +16,9 @@ import optuna
 import pytest
 from typer.testing import CliRunner
 
-from agents.sweep import (TRIAL_KEYS, Range, SweepSpec, list_studies, pareto_front, read_trials, run_sweep,
+from lunar_demo.agents.sweep import (TRIAL_KEYS, Range, SweepSpec, list_studies, pareto_front, read_trials, run_sweep,
                           summarize)
-from app.cli import app
+from lunar_demo.app.cli import app
 
 ROOT = Path(__file__).resolve().parents[1]
 runner = CliRunner()
@@ -96,7 +96,7 @@ def test_a_finished_sweep_runs_nothing_again(grid_run):
 @pytest.mark.slow
 def test_an_interrupted_sweep_resumes_and_runs_only_what_is_missing(tmp_path):
     storage = f"sqlite:///{tmp_path / 'runs' / 'sweeps.db'}"
-    cmd = [sys.executable, "-m", "app.cli", "sweep", *TINY, *GRID, "--runs-dir", str(tmp_path / "runs"),
+    cmd = [sys.executable, "-m", "lunar_demo.app.cli", "sweep", *TINY, *GRID, "--runs-dir", str(tmp_path / "runs"),
            "--study", "s", "--jobs", "1"]
     proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
@@ -165,7 +165,7 @@ def _free_port() -> int:
 ])
 def test_bad_input_exits_2_with_one_paragraph(tmp_path, args, says):
     args = [a.replace("PORT", str(_free_port())) for a in args]
-    p = subprocess.run([sys.executable, "-m", "app.cli", "sweep", "--stages", "scene1", "--timesteps", "512",
+    p = subprocess.run([sys.executable, "-m", "lunar_demo.app.cli", "sweep", "--stages", "scene1", "--timesteps", "512",
                         "--runs-dir", str(tmp_path), *args], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert p.returncode == 2, p.stderr
     err = "\n".join(ln for ln in p.stderr.splitlines() if not ln.startswith("pybullet build time"))
@@ -175,7 +175,7 @@ def test_bad_input_exits_2_with_one_paragraph(tmp_path, args, says):
 
 def test_a_named_study_refuses_other_settings(grid_run):
     tmp, out = grid_run
-    p = subprocess.run([sys.executable, "-m", "app.cli", "sweep", *TINY[:4], "1024", *TINY[5:], *GRID,
+    p = subprocess.run([sys.executable, "-m", "lunar_demo.app.cli", "sweep", *TINY[:4], "1024", *TINY[5:], *GRID,
                         "--runs-dir", str(tmp / "runs"), "--study", out["study"]],
                        capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert p.returncode == 2 and "timesteps 512 → 1024" in p.stderr, p.stderr
@@ -242,7 +242,7 @@ def test_pareto_front():
 
 
 def test_a_sweep_stops_on_ctrl_c_and_kill_even_when_started_with_ctrl_c_ignored():
-    from agents.sweep import _restore_signals, _take_signals
+    from lunar_demo.agents.sweep import _restore_signals, _take_signals
 
     old = signal.signal(signal.SIGINT, signal.SIG_IGN)  # as for `cmd &` in a non-interactive shell
     try:

@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 import torch as th
 
-from curricula import make_env as stage_env
-from agents.algos import ALGO_CLASSES
-from agents.store import AgentError
-from agents.train import TrainSpec, train
+from lunar_demo.curricula import make_env as stage_env
+from lunar_demo.agents.algos import ALGO_CLASSES
+from lunar_demo.agents.store import AgentError
+from lunar_demo.agents.train import TrainSpec, train
 
 from .test_agents import _spec
 
@@ -64,7 +64,7 @@ def test_a_shared_extractor_seeds_separate_actor_and_critic_extractors(tmp_path)
     spec = _spec(tmp_path, "sep", timesteps=2, init=str(tmp_path / "shared"),
                  hyper={"separate_networks": True, "n_steps": 2, "batch_size": 2, "n_epochs": 1})
     train(spec)
-    from agents.store import load_policy
+    from lunar_demo.agents.store import load_policy
 
     env = stage_env("scene1", small=True)
     child = load_policy(tmp_path / "sep", env.observation_space, env.action_space).model.policy
@@ -80,7 +80,7 @@ def test_a_shared_extractor_seeds_separate_actor_and_critic_extractors(tmp_path)
 
 
 def test_a_paper_state_parent_seeds_a_state_attitude_child_that_acts_alike(tmp_path):
-    from agents.store import load_policy
+    from lunar_demo.agents.store import load_policy
 
     train(_spec(tmp_path, "paper", timesteps=64))
     child_spec = _spec(tmp_path, "att", timesteps=2, init=str(tmp_path / "paper"),
@@ -112,8 +112,8 @@ def _batch(agent, obs):
 
 
 def test_a_state_attitude_agent_drives_a_paper_state_env_as_it_drives_its_own(tmp_path):
-    from agents.evaluate import TrainedViewAgent, make_agent, run_episode
-    from agents.store import load_policy
+    from lunar_demo.agents.evaluate import TrainedViewAgent, make_agent, run_episode
+    from lunar_demo.agents.store import load_policy
 
     train(_spec(tmp_path, "att", timesteps=64, overrides={"state_attitude": True}))
     e4 = stage_env("scene2", small=True)
@@ -131,8 +131,8 @@ def test_a_state_attitude_agent_drives_a_paper_state_env_as_it_drives_its_own(tm
 def test_an_agent_trained_with_another_camera_sees_through_its_own_in_a_shared_env(tmp_path):
     """A camera ablation is compared on the same env as every other agent: the adapter
     renders the agent's own camera, so it drives exactly as in its own env."""
-    from agents.evaluate import TrainedViewAgent, make_agent, run_episode
-    from agents.store import load_policy
+    from lunar_demo.agents.evaluate import TrainedViewAgent, make_agent, run_episode
+    from lunar_demo.agents.store import load_policy
 
     tilt = {"depth": {"tilt_deg": 8.0, "mount_height_m": 0.4}}
     train(_spec(tmp_path, "cam", timesteps=64, overrides=tilt))

@@ -22,11 +22,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.scene import SceneView, rover_mesh
+from lunar_demo.app.scene import SceneView, rover_mesh
 from lunar_env.geometry import quat_wxyz
-from app.session import ASTAR, LabSession
-from app.trainer import TrainingManager
-from agents.store import list_agents, shipped_agents_dir
+from lunar_demo.app.session import ASTAR, LabSession
+from lunar_demo.app.trainer import TrainingManager
+from lunar_demo.agents.store import list_agents, shipped_agents_dir
 from lunar_env.rover import urdf_path
 from lunar_env.terrain import flat
 
@@ -221,7 +221,7 @@ class RawClient:
         import msgspec
         from websockets.sync.client import connect
 
-        from app.browser import decode_frame
+        from lunar_demo.app.browser import decode_frame
 
         self._enc = msgspec.msgpack.encode
         self.ws = connect(url, subprotocols=[f"viser-v{viser.__version__}"], max_size=None, **connect_kwargs)
@@ -261,7 +261,7 @@ class RawClient:
 
 @pytest.fixture
 def guarded_viewer(session):
-    from app.viewer import LabViewer
+    from lunar_demo.app.viewer import LabViewer
 
     v = LabViewer(session, host="127.0.0.1", port=0, token_required=True, token="sesame")
     session.start()
@@ -311,7 +311,7 @@ def test_operator_url_carries_the_token(guarded_viewer):
 
 
 def test_local_server_needs_no_token(session):
-    from app.viewer import LabViewer
+    from lunar_demo.app.viewer import LabViewer
 
     v = LabViewer(session, port=0)
     try:
@@ -412,8 +412,8 @@ def test_elevation_colouring_is_a_second_mesh_shown_instead(guarded_viewer):
 
 @pytest.mark.skipif(not (Path(__file__).resolve().parents[2] / "shared" / "dem").is_dir(), reason="no ../shared/dem")
 def test_a_loaded_dem_is_a_stage(tmp_path):
-    from app.session import DEM_STAGE
-    from app.serve import _stage_dem
+    from lunar_demo.app.session import DEM_STAGE
+    from lunar_demo.app.serve import _stage_dem
     from lunar_env.dem import read_dem
 
     tif = Path(__file__).resolve().parents[2] / "shared" / "dem" / "Shoemaker_final_adj_5mpp_surf_1k.tif"
@@ -436,7 +436,7 @@ def test_a_foreign_web_page_is_only_a_visitor_of_a_local_lab(session):
     import msgspec
     from websockets.sync.client import connect
 
-    from app.viewer import LabViewer
+    from lunar_demo.app.viewer import LabViewer
 
     v = LabViewer(session, port=0)
     try:
@@ -458,7 +458,7 @@ def test_a_foreign_web_page_is_only_a_visitor_of_a_local_lab(session):
 def test_the_lab_starts_with_an_agent_only_where_its_evaluation_succeeded(tmp_path):
     # scene1's shipped agents were evaluated at >= 99 % there; scene2's shipped PPO
     # reached 30-51 %, so a newcomer on scene2 watches A* instead.
-    from app.catalog import ASTAR, INITIAL_AGENT_MIN_SUCCESS, eval_success
+    from lunar_demo.app.catalog import ASTAR, INITIAL_AGENT_MIN_SUCCESS, eval_success
 
     s1 = LabSession(stage="scene1", small=True, mode="kinematic", runs_dir=tmp_path / "a")
     s2 = LabSession(stage="scene2", small=True, mode="kinematic", runs_dir=tmp_path / "b")
