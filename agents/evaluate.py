@@ -465,7 +465,7 @@ def evaluate(
     from .stratify import paired as pair_test
 
     # One observation at a time: more intra-op threads only fight the physics and any
-    # training beside us (measured: 9 s an episode with 2 threads next to a trainer, 1 s with 1).
+    # training beside us (docs/decisions.md).
     torch.set_num_threads(torch_threads)
     own = env is None
     if own:

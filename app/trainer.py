@@ -56,9 +56,8 @@ def _put(queue, msg: dict[str, Any]) -> None:
 def train_worker(spec_fields: dict[str, Any], queue, stop_event) -> None:
     """Child-process entry point: run one training, report progress, errors and the summary."""
     try:
-        # Lower priority than the server: on a 2-core laptop the 20 Hz playback must get
-        # its ~15 % of a core on time, and training takes everything else. At nice 5 the
-        # playback still lost ticks to the trainer under load; at 10 it does not.
+        # Lower priority than the server: the 20 Hz playback must get its share of a core
+        # on time, and training takes everything else (nice 10: docs/decisions.md).
         os.nice(10)
     except (AttributeError, OSError):
         pass

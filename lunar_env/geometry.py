@@ -16,8 +16,8 @@ def quat_xyzw(rot: np.ndarray) -> list[float]:
     """Unit quaternion (x, y, z, w), PyBullet's order, of a 3×3 rotation matrix (Shepperd's method).
 
     Written out rather than taken from scipy: scipy's ``Rotation.as_quat`` returns the same
-    rotation with a different sign or last bit for most matrices, and PyBullet's contact
-    dynamics amplify that into different episodes from the same seed.
+    rotation with a different sign or last bit, and PyBullet turns that into different
+    episodes from the same seed (docs/decisions.md).
     """
     m = np.asarray(rot, np.float64)
     tr = m[0, 0] + m[1, 1] + m[2, 2]

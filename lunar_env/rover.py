@@ -53,11 +53,8 @@ URDF_RESOURCE = ("rover", "jackal_like.urdf")  # under the ``assets`` package
 # exactly RoverConfig.friction.
 GROUND_FRICTION = 1.0  # [-] lateral friction given to the terrain body
 
-# Bullet's default is 50 iterations. With 10, a control step costs ~1.8 ms instead of
-# ~2.3 ms (physics_dt = 1/120), straight driving and attitude on slopes are unchanged,
-# and the yaw rate stays within the skid-steer calibration's ±12 %. Turning trajectories
-# do differ from 50's by up to ~0.1 m / ~8° over a 20-step mixed drive, but so do 20's
-# from 50's: skid-steer scrubbing is that sensitive, not more converged at 50.
+# Fewer than Bullet's default 50: faster, and no less accurate for skid-steer driving
+# (measurements in docs/decisions.md).
 SOLVER_ITERATIONS = 10  # [-] numSolverIterations set on the rover's client
 
 SETTLE_TIME_S = 0.1  # [s] physics time simulated with braked wheels after a reset

@@ -50,9 +50,8 @@ from .terrain import HeightMap
 __all__ = ["DepthCamera", "Lidar", "TerrainGrid", "terrain_grid"]
 
 # Shifts (log2 of the block side in cells) of the max-height pyramid levels above the
-# cells themselves: 4-, 16- and 64-cell blocks (1 m, 4 m, 16 m at 0.25 m cells).
-# On 200 m scene2-like maps one level was 1.6-2x slower per depth frame; two to five
-# levels (shifts 1-6) all came within noise of each other (±5 %).
+# cells themselves: 4-, 16- and 64-cell blocks (1 m, 4 m, 16 m at 0.25 m cells); the
+# measurements behind the choice are in docs/decisions.md.
 _LEVEL_SHIFTS = (2, 4, 6)
 
 # [m] slack on the global height culls, so rounding never cuts a ray short of a hit.
