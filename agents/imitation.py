@@ -29,9 +29,15 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import asdict, dataclass
-from typing import Any, Callable, Optional
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Callable, Optional
 
 import numpy as np
+
+from .vec_env import worker_env
+
+if TYPE_CHECKING:
+    from .train_spec import TrainSpec
 
 #: Map seeds of demonstrations: away from training's (< 2**31) and evaluation's (2**40 +).
 DEMO_MAP_SEED_BASE = 2**36
@@ -71,7 +77,7 @@ def _check(cfg: CloneConfig) -> None:
 
 
 def _astar_expert():
-    from .astar import AStarAgent
+    from .follower import AStarAgent
 
     return AStarAgent()
 
@@ -238,3 +244,93 @@ def clone_policy(policy, demos: dict[str, Any], cfg: CloneConfig, seed: int,
     policy.set_training_mode(False)
     return {"samples": n, "epochs": history, "wall_s": time.perf_counter() - t0,
             "chance_ce": math.log(int(policy.action_space.n))}
+
+
+# ------------------------------------------------------- cloning before RL (train --bc-episodes)
+def _collect_shard(stage: str, mode: str, small: bool, overrides: dict[str, Any], cfg, seed: int,
+                   first: int, count: int, learner_dir: str = "", beta: float = 1.0) -> dict[str, Any]:
+    """One worker's share of the demonstrations (module level, so it pickles).
+
+    ``learner_dir``: a saved policy that drives (sampled) when the expert does not (DAgger).
+    """
+    env = worker_env(stage, mode, small, overrides)
+    try:
+        learner = None
+        if learner_dir:
+            from .store import load_policy
+
+            learner = load_policy(Path(learner_dir), env.observation_space, env.action_space, greedy=False)
+        return collect_demonstrations(env, cfg, seed, first=first, count=count, learner=learner, beta=beta)
+    finally:
+        env.close()
+
+
+def clone_expert(model, spec: "TrainSpec", pcfg, workers: int = 1, out: Optional[Path] = None,
+                 report: Optional[Callable[[str], None]] = None) -> dict[str, Any]:
+    """Behaviour-clone the expert into ``model``'s policy on the first stage (``--bc-episodes``).
+
+    Demonstrations are collected in ``spec.mode`` on procedural maps no training or
+    evaluation episode uses, split over ``workers`` processes (the data does not depend
+    on the split). With ``--dagger-iters N``, N more rounds of ``bc_episodes`` episodes
+    each are driven by the clone so far (saved to ``out/dagger/`` for the workers),
+    labelled by the expert, and added to the data before retraining. Returns what was
+    done, for train.json and agent.json.
+    """
+    from .store import save_policy
+
+    cfg = CloneConfig(episodes=spec.bc_episodes, noise=spec.bc_noise, epochs=spec.bc_epochs, gamma=pcfg.gamma,
+                      expert=spec.bc_expert, dagger_iters=spec.dagger_iters)
+    stage = spec.stages[0]
+    t0 = time.perf_counter()
+    workers = max(1, min(int(workers), cfg.episodes))
+    data: list[dict[str, Any]] = []
+    rounds: list[dict[str, Any]] = []
+    res: dict[str, Any] = {}
+    t_collect = 0.0
+    for r in range(cfg.dagger_iters + 1):
+        beta = dagger_beta(r)
+        learner_dir = ""
+        if r > 0:
+            assert out is not None, "DAgger rounds need a run folder for the clone"
+            learner_dir = str(out / "dagger")
+            save_policy(model, Path(learner_dir), spec.algo, pcfg, {"stage": stage, "dagger_round": r})
+        base = r * cfg.episodes  # every round has episodes (and maps) of its own
+        bounds = np.linspace(0, cfg.episodes, workers + 1).astype(int)
+        jobs = [(stage, spec.mode, spec.small, dict(spec.overrides), cfg, spec.seed, base + int(a), int(b - a),
+                 learner_dir, beta) for a, b in zip(bounds[:-1], bounds[1:])]
+        tag = f"cloning {cfg.expert}" + (f" (DAgger round {r}/{cfg.dagger_iters}, expert drives {100 * beta:.0f}%)"
+                                          if cfg.dagger_iters else "")
+        if report:
+            report(f"{tag}: collecting {cfg.episodes} episodes on {stage} ({spec.mode}, {workers} worker(s))")
+        tc = time.perf_counter()
+        if workers == 1:
+            parts = [_collect_shard(*jobs[0])]
+        else:
+            import multiprocessing as mp
+
+            # Pool's exit terminates the workers: after Ctrl-C they stop at once instead of
+            # finishing their shards (they ignore SIGINT themselves).
+            with mp.get_context("forkserver").Pool(workers) as pool:
+                parts = pool.starmap(_collect_shard, jobs)
+        part = merge_demonstrations(parts)
+        del parts
+        t_collect += time.perf_counter() - tc
+        data.append(part)
+        demos = merge_demonstrations(data) if len(data) > 1 else part
+        if report:
+            report(f"{tag}: {len(part['actions'])} steps from {part['episodes']} episodes "
+                   f"({part['successes']} reached the goal, {part['dropped']} had no path); "
+                   f"training {cfg.epochs} epoch(s) on {len(demos['actions'])} steps")
+        res = clone_policy(model.policy, demos, cfg, spec.seed + r,
+                           progress=(lambda e, st: report(f"{tag}: epoch {e}/{cfg.epochs}, accuracy "
+                                                          f"{100 * st['accuracy']:.1f}%, cross-entropy {st['ce']:.3f}"))
+                           if report else None)
+        rounds.append({"round": r, "beta": beta, "episodes": part["episodes"], "successes": part["successes"],
+                       "steps": int(len(part["actions"])), "final": res["epochs"][-1]})
+        del demos
+    return {
+        "config": asdict(cfg), "stage": stage, "mode": spec.mode,
+        "episodes": sum(d["episodes"] for d in data), "successes": sum(d["successes"] for d in data),
+        "dropped": sum(d["dropped"] for d in data), "samples": res["samples"], "epochs": res["epochs"],
+        "rounds": rounds, "collect_s": t_collect, "wall_s": time.perf_counter() - t0,
+    }
