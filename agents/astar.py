@@ -4,17 +4,18 @@ Paper §5.3: "A* uses the terrain processing of ref. [9] to pre-convert the elev
 map into a traversability binary map and search for the optimal path in the feasible
 region". Here that is three steps, each a function that can be tested alone:
 
-1. :func:`traversability` turns a :class:`~lunar_env.terrain.HeightMap` into a boolean
-   map (True = the rover's centre may be there): slope, detrended roughness and step
-   height thresholds, inflated by the rover's footprint, the map edge kept clear;
+1. :func:`~lunar_demo.agents.traversability.traversability` (``agents/traversability.py``)
+   turns a :class:`~lunar_env.terrain.HeightMap` into a boolean map (True = the rover's
+   centre may be there): slope, detrended roughness and step height thresholds,
+   inflated by the rover's footprint, the map edge kept clear;
 2. :func:`astar` searches an 8-connected grid for the shortest (optionally slope-
    weighted) path, with a compiled (numba) core: a 4 M-cell map in well under a second;
 3. :func:`plan` ties them together in world coordinates, snaps a start or goal that lies
    on a blocked cell, and shortcuts the staircase grid path by line of sight.
 
-:class:`AStarAgent` then drives :class:`~lunar_env.env.LunarRoverEnv` along the path
-with the env's own Table-1 actions (pure pursuit), so A* is scored by exactly the
-metrics the learned agents are. It reads the map (A* is the map-based method), which
+:class:`~lunar_demo.agents.follower.AStarAgent` (``agents/follower.py``) then drives
+:class:`~lunar_env.env.LunarRoverEnv` along the path with the env's own Table-1 actions
+(pure pursuit), so A* is scored by exactly the metrics the learned agents are. It reads the map (A* is the map-based method), which
 the learned agents never do.
 
 Two named configurations are the evaluator's two A* agents: :data:`PAPER_ASTAR`
@@ -30,17 +31,16 @@ along +x and row ``j`` along +y; cells and paths are given as ``(i, j)``.
 from __future__ import annotations
 
 import math
-import weakref
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Optional, Sequence
 
 import numpy as np
 from numba import njit
 
-from lunar_env.config import RewardConfig
-from lunar_env.env import ACTIONS
-from lunar_env.geometry import wrap_angle
 from lunar_env.terrain import HeightMap
+
+from .traversability import (PAPER_ASTAR, SAFE_ASTAR, PlanningError, PlanningGrid, TraversabilityConfig, hazards,
+                             planning_grid, traversability)
 
 __all__ = [
     "PAPER_ASTAR",
@@ -58,245 +58,8 @@ __all__ = [
 ]
 
 SQRT2 = math.sqrt(2.0)
-REPLAN_COOLDOWN = 10  # [steps] the follower tries to replan at most this often
 
 
-class PlanningError(ValueError):
-    """No path can be planned; the message says why and which setting to change."""
-
-
-@dataclass(frozen=True)
-class TraversabilityConfig:
-    """How the height map becomes a binary traversability map, and how A* weighs it."""
-
-    # Below the env's 20° attitude limit (RewardConfig.theta_max/phi_max) with room for
-    # the rover's pitch and roll swinging on rough ground and in turns.
-    max_slope_deg: float = 15.0  # [deg] steeper cells are blocked
-    # Residual height std about the local best-fit plane (so a smooth slope is not
-    # "rough"). Scene2's fBm and relief alone score at most 0.012 m; a 0.7 m rock
-    # (0.35 m high) over 0.08 m. Single rocks under ~0.7 m are caught by the
-    # step height and slope tests instead; roughness adds rock clusters and rubble.
-    max_roughness_m: float = 0.08  # [m] rougher cells are blocked
-    roughness_window_m: float = 1.0  # [m] side of the window roughness is measured over (≈ 2 rover lengths)
-    # Max |height difference| to any of the 8 neighbouring cells: catches rock edges and
-    # walls too narrow for the slope's central differences on coarse maps. 0.2 m is two
-    # wheel radii (0.098 m), and above the 0.19 m a 15° slope rises along a diagonal of
-    # a 0.5 m cell, so legal slopes are never flagged on maps up to 0.5 m/cell.
-    step_height_m: float = 0.2  # [m] bigger neighbour-to-neighbour steps are blocked
-    # Half the rover's diagonal (hypot(0.51, 0.43) / 2 = 0.334 m) plus a margin for the
-    # follower cutting corners and the lidar's 0.5 m collision distance (Eq. 4 d_min).
-    inflate_m: float = 0.6  # [m] cells this close to a hazard are blocked (footprint inflation)
-    # The env ends an episode 0.5 m from the edge (env.EDGE_MARGIN_M): keep clear of it.
-    edge_margin_m: float = 1.0  # [m] cells this close to the map edge are blocked
-    # Extra cost per metre = slope_cost · slope / max_slope_deg, so a metre on the
-    # steepest allowed slope costs (1 + slope_cost) m; 0 = shortest path.
-    slope_cost: float = 0.0  # [-] weight of the slope (slip) cost
-    # Plan on a coarser grid for big maps (an integer multiple of the map's cell is
-    # used); a coarse cell is blocked if any map cell under it is. None = the map's cell.
-    planning_cell_m: Optional[float] = None  # [m] planning grid spacing
-    snap_radius_m: float = 1.5  # [m] a blocked start/goal moves to the nearest free cell this close
-
-
-#: ``astar``, the paper's baseline (§5.3): "leads directly to the target point, avoiding
-#: obstacle areas ... that exceed the capability limit". The shortest path, blocking only
-#: slopes beyond the env's attitude limits (θ_max = φ_max = 20°, RewardConfig) and no
-#: slope cost. Roughness, step height and the footprint inflation stay: a rock or a
-#: rock field is beyond the rover's capability too (a 0.2 m step is two wheel radii,
-#: and a return within d_min = 0.5 m of the lidar ends the episode as a collision), and
-#: central-difference slopes on 0.25 m cells miss narrow rock edges.
-PAPER_ASTAR = TraversabilityConfig(
-    max_slope_deg=min(RewardConfig().theta_max, RewardConfig().phi_max),
-    slope_cost=0.0,
-)
-
-#: ``astar-safe``: the stricter planner (SPEC: "adds slope cost and a stricter slope
-#: limit"): slopes over 15° blocked (room for the attitude swinging on rough ground
-#: and in turns), and a metre on the steepest allowed slope costs 2 m, so the path
-#: prefers flat ground and slips least.
-SAFE_ASTAR = TraversabilityConfig(max_slope_deg=15.0, slope_cost=1.0)
-
-
-# --------------------------------------------------------------------------- maps
-def _detrended_roughness(h: np.ndarray, cell: float, window_m: float) -> np.ndarray:
-    """Std [m] of heights about the least-squares plane over a square window.
-
-    :meth:`HeightMap.roughness` measures about the local mean, which counts a smooth
-    15° slope as 0.1 m "rough" over 1 m; removing the plane leaves rocks and pits.
-    On a symmetric window the plane's x, y and constant terms are orthogonal, so the
-    residual variance is var(h) − (a²Σdx² + b²Σdy²)/N, all from box filters.
-    """
-    from scipy.ndimage import correlate1d, uniform_filter, uniform_filter1d
-
-    w = max(3, int(round(window_m / cell)) | 1)
-    r = w // 2
-    off = np.arange(-r, r + 1, dtype=np.float64)
-    sxx = w * float((off * off).sum())  # Σ dx² over the window (same for dy)
-    mean = uniform_filter(h, w, mode="nearest")
-    var = uniform_filter(h * h, w, mode="nearest") - mean * mean
-    a = uniform_filter1d(correlate1d(h, off, axis=1, mode="nearest"), w, axis=0, mode="nearest") * w / sxx
-    b = uniform_filter1d(correlate1d(h, off, axis=0, mode="nearest"), w, axis=1, mode="nearest") * w / sxx
-    res = var - (a * a + b * b) * sxx / (w * w)
-    return np.sqrt(np.maximum(res, 0.0))
-
-
-def _step_height(h: np.ndarray) -> np.ndarray:
-    """Max |height difference| [m] between each cell and its 8 neighbours."""
-    from scipy.ndimage import maximum_filter, minimum_filter
-
-    return np.maximum(maximum_filter(h, 3, mode="nearest") - h, h - minimum_filter(h, 3, mode="nearest"))
-
-
-def _disc(radius_cells: float) -> np.ndarray:
-    r = int(math.floor(radius_cells + 1e-9))
-    off = np.arange(-r, r + 1)
-    return (off[:, None] ** 2 + off[None, :] ** 2) <= radius_cells * radius_cells + 1e-9
-
-
-def _check_cfg(cfg: TraversabilityConfig) -> None:
-    for name in ("max_slope_deg", "max_roughness_m", "roughness_window_m", "step_height_m"):
-        if not getattr(cfg, name) > 0:
-            raise PlanningError(f"TraversabilityConfig.{name} must be positive, got {getattr(cfg, name)}")
-    for name in ("inflate_m", "edge_margin_m", "slope_cost", "snap_radius_m"):
-        if not getattr(cfg, name) >= 0:
-            raise PlanningError(f"TraversabilityConfig.{name} must be ≥ 0, got {getattr(cfg, name)}")
-    if cfg.planning_cell_m is not None and not cfg.planning_cell_m > 0:
-        raise PlanningError(f"planning_cell_m must be positive or None, got {cfg.planning_cell_m}")
-
-
-def hazards(hm: HeightMap, cfg: TraversabilityConfig = TraversabilityConfig()) -> dict[str, np.ndarray]:
-    """The per-criterion hazard masks (True = hazard) on the map's grid, before inflation.
-
-    Returns:
-        ``{"slope", "roughness", "step"}`` boolean arrays shaped like ``hm.heights``,
-        for the viewer and for explaining why a cell is blocked.
-    """
-    _check_cfg(cfg)
-    h = hm.heights.astype(np.float64)
-    return {
-        "slope": hm.slope_deg() > cfg.max_slope_deg,
-        "roughness": _detrended_roughness(h, hm.cell, cfg.roughness_window_m) > cfg.max_roughness_m,
-        "step": _step_height(h) > cfg.step_height_m,
-    }
-
-
-def traversability(hm: HeightMap, cfg: TraversabilityConfig = TraversabilityConfig()) -> np.ndarray:
-    """Binary traversability map on the height map's own grid.
-
-    A cell is blocked when its slope, detrended roughness or step height passes the
-    threshold, when it lies within ``inflate_m`` (centre to centre) of such a cell (the
-    rover's footprint, by ``scipy.ndimage.binary_dilation`` with a disc), or within
-    ``edge_margin_m`` of the map edge.
-
-    Args:
-        hm: the height map.
-        cfg: thresholds and inflation.
-
-    Returns:
-        bool array shaped like ``hm.heights`` (``[j, i]``), True = traversable.
-    """
-    from scipy.ndimage import binary_dilation
-
-    hz = hazards(hm, cfg)
-    blocked = hz["slope"] | hz["roughness"] | hz["step"]
-    rad = cfg.inflate_m / hm.cell
-    if rad >= 1.0 and blocked.any():
-        blocked = binary_dilation(blocked, structure=_disc(rad))
-    e = int(math.ceil(cfg.edge_margin_m / hm.cell - 1e-9))
-    if e > 0:
-        blocked[:e] = blocked[-e:] = True
-        blocked[:, :e] = blocked[:, -e:] = True
-    return ~blocked
-
-
-@dataclass(frozen=True, eq=False)
-class PlanningGrid:
-    """The grid A* searches: traversability and cost at ``cell`` spacing, in world terms.
-
-    Planning cell ``(I, J)`` covers map cells ``[I·f, (I+1)·f) × [J·f, (J+1)·f)`` with
-    ``f = factor``; its centre is at world ``origin + (I, J) · cell``.
-    """
-
-    free: np.ndarray  # (ny, nx) bool, True = traversable
-    cost: Optional[np.ndarray]  # (ny, nx) float32 extra cost per metre, None = pure length
-    cell: float  # [m] planning cell size
-    origin: tuple[float, float]  # [m] world (x, y) of cell (0, 0)'s centre
-    factor: int  # [-] map cells per planning cell along each axis
-    map_extent: tuple[float, float, float, float]  # [m] the height map's (xmin, xmax, ymin, ymax)
-    _clearance: list = field(default_factory=list, repr=False)  # lazily computed, see clearance_m
-
-    @property
-    def shape(self) -> tuple[int, int]:
-        return self.free.shape  # type: ignore[return-value]
-
-    def index_of_xy(self, x: float, y: float) -> tuple[int, int]:
-        """Planning cell (i, j) containing world (x, y), clipped to the grid."""
-        i = int(math.floor((x - self.origin[0]) / self.cell + 0.5))
-        j = int(math.floor((y - self.origin[1]) / self.cell + 0.5))
-        return min(max(i, 0), self.shape[1] - 1), min(max(j, 0), self.shape[0] - 1)
-
-    def xy_of_index(self, ij: np.ndarray) -> np.ndarray:
-        """World (x, y) of planning cell centres; ``ij`` is (N, 2) of (i, j)."""
-        ij = np.asarray(ij, dtype=np.float64).reshape(-1, 2)
-        return np.asarray(self.origin) + ij * self.cell
-
-    def clearance_m(self) -> np.ndarray:
-        """[m] distance from each cell centre to the nearest blocked cell (0 on blocked)."""
-        if not self._clearance:
-            from scipy.ndimage import distance_transform_edt
-
-            self._clearance.append((distance_transform_edt(self.free) * self.cell).astype(np.float32))
-        return self._clearance[0]
-
-
-# Traversability per (map, config): repeated episodes on one map reuse it. Keyed weakly
-# by the HeightMap object (identity-hashed), so a map that is dropped frees its grids.
-_GRID_CACHE: "weakref.WeakKeyDictionary[HeightMap, dict[TraversabilityConfig, PlanningGrid]]" = (
-    weakref.WeakKeyDictionary()
-)
-
-
-def planning_grid(hm: HeightMap, cfg: TraversabilityConfig = TraversabilityConfig()) -> PlanningGrid:
-    """The (cached) grid A* plans on for ``hm`` under ``cfg``.
-
-    With ``planning_cell_m`` set, ``f = round(planning_cell_m / hm.cell)`` map cells per
-    side form one planning cell, blocked if any of them is (conservative), with the
-    mean slope cost of its map cells.
-    """
-    per_map = _GRID_CACHE.setdefault(hm, {})
-    grid = per_map.get(cfg)
-    if grid is not None:
-        return grid
-    free = traversability(hm, cfg)
-    cost = None
-    if cfg.slope_cost > 0:
-        cost = (cfg.slope_cost / cfg.max_slope_deg) * hm.slope_deg().astype(np.float32)
-    f = 1 if cfg.planning_cell_m is None else max(1, int(round(cfg.planning_cell_m / hm.cell)))
-    if f > 1:
-        ny, nx = free.shape
-        cy, cx = -(-ny // f), -(-nx // f)
-        # Partial blocks at the far edges only count the map cells they hold.
-        blk = np.zeros((cy * f, cx * f), dtype=bool)
-        blk[:ny, :nx] = ~free
-        free = ~blk.reshape(cy, f, cx, f).any(axis=(1, 3))
-        if cost is not None:
-            s = np.zeros((cy * f, cx * f), dtype=np.float64)
-            n = np.zeros((cy * f, cx * f), dtype=np.float64)
-            s[:ny, :nx] = cost
-            n[:ny, :nx] = 1.0
-            cost = (s.reshape(cy, f, cx, f).sum(axis=(1, 3)) / n.reshape(cy, f, cx, f).sum(axis=(1, 3))).astype(
-                np.float32
-            )
-    off = 0.5 * (f - 1) * hm.cell  # a block's centre is (f − 1)/2 map cells in
-    grid = PlanningGrid(
-        free=free,
-        cost=cost,
-        cell=hm.cell * f,
-        origin=(hm.origin[0] + off, hm.origin[1] + off),
-        factor=f,
-        map_extent=hm.extent,
-    )
-    per_map[cfg] = grid
-    return grid
 
 
 # ------------------------------------------------------------------ search core
@@ -705,229 +468,11 @@ def plan(
     )
 
 
-# --------------------------------------------------------------------- follower
-class AStarAgent:
-    """A* planning plus a pure-pursuit follower that speaks the env's Table-1 actions.
+def __getattr__(name: str) -> Any:
+    """``AStarAgent`` (and its helper) moved to :mod:`lunar_demo.agents.follower`; the old
+    import path still works (imported lazily: the follower itself imports :func:`plan`)."""
+    if name in ("AStarAgent", "_point_along"):
+        from . import follower
 
-    An :class:`agents.agent.Agent`::
-
-        agent = AStarAgent()
-        obs, info = env.reset(seed=s)
-        agent.reset(env, s)
-        while not done:
-            obs, r, term, trunc, info = env.step(agent.act(obs, env))
-
-    Steering, each step:
-
-    1. Re-shortcut from where the rover is: head for the farthest waypoint ahead that is
-       in line of sight on the traversability grid (after a turn or a drift the rover
-       goes straight for the next corner instead of back onto the old segment).
-    2. Target the point ``lookahead_m`` along that polyline; e = heading error to it.
-    3. |e| > ``hard_turn_rad``: the hardest turn, |ω| = 1 rad/s, at 1 m/s (radius 1 m)
-       where ``open_clearance_m`` of free ground is around the rover, at 0.5 m/s
-       (radius 0.5 m) when the turn is sharp (|e| > ``sharp_turn_rad``) in a tight spot.
-       Turning slowly in the open would waste steps: scene1's T = 100 steps for 20 m
-       leaves one to spare for a start facing 100° away.
-    4. Otherwise pure pursuit: the 1 m/s action whose curvature ω/v is nearest the arc
-       through the target, κ = 2 sin(e)/L.
-
-    If nothing ahead is in sight (the rover clipped a hazard's inflation zone) it keeps
-    to the last line it had in sight, and replans from where it is when more than
-    ``replan_m`` off it. When no path exists at all and ``fallback`` is on, it records
-    why in :attr:`plan_error` and heads straight for the goal, so the evaluator scores
-    the episode (a failure, usually) rather than crashing.
-
-    Attributes:
-        name: its label in tables ("astar"; the safe variant is "astar-safe").
-        path: the current :class:`PlannedPath` (None before ``reset`` or when planning failed).
-        path_xy: its (N, 2) waypoints, for drawing.
-        replans: how many times this episode the path was replanned.
-        plan_error: why planning failed this episode, or None.
-    """
-
-    name = "astar"
-
-    def __init__(
-        self,
-        cfg: TraversabilityConfig = TraversabilityConfig(),
-        lookahead_m: float = 1.5,
-        hard_turn_rad: float = 0.35,
-        sharp_turn_rad: float = 0.8,
-        open_clearance_m: float = 2.0,
-        replan_m: float = 2.0,
-        fallback: bool = True,
-        name: str = "astar",
-    ) -> None:
-        if not lookahead_m > 0:
-            raise ValueError(f"lookahead_m must be positive, got {lookahead_m}")
-        self.cfg = cfg
-        self.lookahead_m = float(lookahead_m)
-        self.hard_turn_rad = float(hard_turn_rad)
-        self.sharp_turn_rad = float(sharp_turn_rad)
-        self.open_clearance_m = float(open_clearance_m)
-        self.replan_m = float(replan_m)
-        self.fallback = bool(fallback)
-        self.name = name
-        self.plan_error: Optional[str] = None
-        self.path: Optional[PlannedPath] = None
-        self.path_xy: np.ndarray = np.zeros((0, 2))
-        self.replans = 0
-        self._env: Any = None
-        self._grid: Optional[PlanningGrid] = None
-        self._next = 1  # index of the waypoint the rover is heading for
-        self._wp_ij = np.zeros((0, 2), np.int64)  # planning cells of the waypoints
-        self._anchor = np.zeros(2)  # [m] where the rover last had waypoint _next in sight
-        self._steps = 0  # act() calls this episode
-        self._replan_at = -(10**9)  # step of the last replanning attempt
-        # The 1 m/s Table-1 actions as (k, κ = ω / v): pure pursuit's choices.
-        self._fast = tuple((k, w / v) for k, (v, w) in enumerate(ACTIONS) if v == 1.0)
-        # The hardest turns, keyed by (slow, left).
-        self._hard = {(v < 1.0, w > 0): k for k, (v, w) in enumerate(ACTIONS) if abs(w) == 1.0}
-
-    # ------------------------------------------------------------------ planning
-    def reset(self, env: Any, seed: Optional[int] = None) -> Optional[PlannedPath]:
-        """Plan on ``env.hm`` from the rover's position to ``env.goal`` (call after env.reset).
-
-        ``seed`` is unused: the plan is deterministic.
-
-        Returns:
-            The planned :class:`PlannedPath`, or None when planning failed and ``fallback`` is
-            on: then :attr:`plan_error` says why and the rover heads straight for the
-            goal, so the episode ends (and is scored) like any other failure.
-
-        Raises:
-            PlanningError: planning failed and ``fallback`` is off.
-        """
-        env = getattr(env, "unwrapped", env)  # gym.make() wrappers do not forward hm/goal
-        self._env = env
-        self.replans = 0
-        self.plan_error = None
-        self._steps = 0
-        self._replan_at = -(10**9)
-        self._grid = planning_grid(env.hm, self.cfg)
-        start = np.asarray(env.state_rover.position[:2], dtype=np.float64)
-        try:
-            return self._plan_from(start, env)
-        except PlanningError as exc:
-            if not self.fallback:
-                raise
-            self.plan_error = str(exc)
-            self._set_path(np.array([start, np.asarray(env.goal, dtype=np.float64)]), None)
-            return None
-
-    def _plan_from(self, xy: np.ndarray, env: Any) -> PlannedPath:
-        path = plan(env.hm, xy, env.goal, self.cfg)
-        self._set_path(path.waypoints, path)
-        return path
-
-    def _set_path(self, waypoints: np.ndarray, path: Optional[PlannedPath]) -> None:
-        assert self._grid is not None
-        self.path = path
-        self.path_xy = waypoints
-        self._wp_ij = np.array([self._grid.index_of_xy(x, y) for x, y in waypoints], np.int64)
-        self._next = 1
-        self._anchor = waypoints[0]
-
-    # ------------------------------------------------------------------ control
-    def _visible_ahead(self, p: np.ndarray) -> int:
-        """Index of the farthest waypoint ahead in line of sight of the rover, or -1.
-
-        Re-shortcutting from where the rover actually is, every step, lets it head
-        straight for the next corner (or the goal) after a turn or a drift instead of
-        first steering back onto the old segment; scene1's T = 100 steps for 20 m
-        leaves no time for that detour. With a slope cost only the next waypoint is
-        considered, so the rover cannot cut across the hill the planner went around;
-        it becomes the one after once the rover is within ``lookahead_m`` of it.
-        """
-        grid = self._grid
-        assert grid is not None
-        i0, j0 = grid.index_of_xy(p[0], p[1])
-        wp = self._wp_ij
-        if grid.cost is None:
-            last = len(wp) - 1
-        else:
-            # Waypoint by waypoint, moving on once within lookahead_m of the current one
-            # (without this the rover circled its first waypoint: astar-safe reached 1 of
-            # 40 scene2 goals).
-            while self._next < len(wp) - 1 and math.hypot(*(p - self.path_xy[self._next])) < self.lookahead_m:
-                self._next += 1
-                # Off sight, keep to the planned segment, not a line from where the rover
-                # last saw the old waypoint (that one cut corners into hazards).
-                self._anchor = self.path_xy[self._next - 1]
-            last = self._next
-        for k in range(last, self._next - 1, -1):
-            if _line_ok(grid.free, _NO_COST, False, i0, j0, int(wp[k, 0]), int(wp[k, 1]), grid.cell, 0.0):
-                return k
-        return -1
-
-    def act(self, obs: Any = None, env: Any = None) -> int:
-        """The Table-1 action (an int in [0, 9]) that tracks the path from the rover's state.
-
-        Args:
-            obs: the env's observation (unused: the follower reads ``env.state_rover``).
-            env: the env being driven; may be left out after :meth:`reset`. A new env, or
-                the first step of a new episode (``env.step_count == 0``) that
-                :meth:`reset` was not called for, plans afresh first.
-        """
-        env = getattr(env, "unwrapped", env) if env is not None else self._env
-        if env is None:
-            raise RuntimeError("pass the env to act(obs, env), or call AStarAgent.reset(env) first")
-        if env is not self._env or self._grid is None or (env.step_count == 0 and self._steps > 0):
-            self.reset(env)
-        self._steps += 1
-        st = env.state_rover
-        p = np.asarray(st.position[:2], dtype=np.float64)
-        k = self._visible_ahead(p)
-        if k >= 0:
-            self._next = k
-            self._anchor = p
-            poly = np.vstack([p, self.path_xy[k:]])
-        else:
-            # Nothing ahead in sight (the rover clipped a hazard's inflation zone): keep
-            # to the last line it had in sight, from its nearest point, or replan from
-            # here if it is far off that line.
-            a, b = self._anchor, self.path_xy[self._next]
-            ab = b - a
-            t = float(np.clip(np.dot(p - a, ab) / max(float(np.dot(ab, ab)), 1e-12), 0.0, 1.0))
-            q = a + t * ab
-            if np.hypot(*(p - q)) > self.replan_m and self._replan(p, env):
-                q = p  # the new path starts at the rover
-            poly = np.vstack([q, self.path_xy[self._next :]])
-        target = _point_along(poly, self.lookahead_m)
-        dx, dy = target - p
-        dist = max(math.hypot(dx, dy), 1e-6)
-        e = wrap_angle(math.atan2(dy, dx) - st.yaw)
-        grid = self._grid
-        i, j = grid.index_of_xy(p[0], p[1])
-        if abs(e) > self.hard_turn_rad:
-            # Big error: the hardest turn. Radius 1 m (1 m/s) where there is room for it,
-            # radius 0.5 m (0.5 m/s) for a sharp turn in a tight spot.
-            tight = abs(e) > self.sharp_turn_rad and grid.clearance_m()[j, i] < self.open_clearance_m
-            return self._hard[(bool(tight), e > 0)]
-        # Small error: pure pursuit, the arc through the target, κ = 2 sin(e) / L, and
-        # the 1 m/s action of nearest curvature.
-        kappa = 2.0 * math.sin(e) / dist
-        return int(min(self._fast, key=lambda a: abs(a[1] - kappa))[0])
-
-    def _replan(self, p: np.ndarray, env: Any) -> bool:
-        # At most once every REPLAN_COOLDOWN steps: a replan on a 4 M-cell map can take
-        # half a second, and one that fails would otherwise be retried every step.
-        if self._steps - self._replan_at < REPLAN_COOLDOWN:
-            return False
-        self._replan_at = self._steps
-        self.replans += 1
-        try:
-            self._plan_from(p, env)
-        except PlanningError:
-            return False  # keep following the old path: better than giving up
-        return True
-
-
-def _point_along(poly: np.ndarray, s: float) -> np.ndarray:
-    """The point ``s`` metres along polyline ``poly`` (its end if shorter)."""
-    seg = np.hypot(*np.diff(poly, axis=0).T)
-    for k, d in enumerate(seg):
-        if s <= d:
-            return poly[k] + (poly[k + 1] - poly[k]) * (s / max(d, 1e-12))
-        s -= d
-    return poly[-1]
+        return getattr(follower, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -110,7 +110,8 @@ def _make_agent(spec: str, env, seed: int = 0, greedy: bool | None = None):
 
         return FlatDepthAgent(make_agent(spec[len("flatdepth+"):], env, seed, greedy=greedy))
     if spec in ("astar", "astar-safe"):
-        from .astar import PAPER_ASTAR, SAFE_ASTAR, AStarAgent
+        from .follower import AStarAgent
+        from .traversability import PAPER_ASTAR, SAFE_ASTAR
 
         return AStarAgent(cfg=SAFE_ASTAR if spec == "astar-safe" else PAPER_ASTAR, name=spec)
     if spec == "random":

@@ -22,7 +22,8 @@ import numpy as np
 
 from lunar_env.geometry import wrap_angle
 
-from .astar import AStarAgent, TraversabilityConfig, _point_along
+from .follower import AStarAgent, _point_along
+from .traversability import TraversabilityConfig
 
 
 def project_onto_path(path_xy: np.ndarray, p: np.ndarray, first: int = 0, window: int = 8) -> tuple[int, np.ndarray]:

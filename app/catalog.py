@@ -200,7 +200,8 @@ class AgentCatalog:
         """
         kind, folder = self.entry(label)
         if kind == "astar":
-            from lunar_demo.agents.astar import PAPER_ASTAR, AStarAgent
+            from lunar_demo.agents.follower import AStarAgent
+            from lunar_demo.agents.traversability import PAPER_ASTAR
 
             return AStarAgent(cfg=PAPER_ASTAR)
         if kind == "random":
