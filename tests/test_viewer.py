@@ -115,18 +115,28 @@ def test_snapshot_poses_rover_rays_goal_and_trail(server, session):
     assert scene._trail_drawn == 0 and not scene._trail[0].visible
 
 
-def test_scene_update_is_cheap(server, session):
-    """A pose plus 180 rays a tick must cost far less than the 50 ms between ticks."""
+def test_a_scene_update_moves_handles_and_never_resends_the_terrain(server, session):
+    """A tick poses existing handles; only the trail may add a chunk now and then. (The rate
+    a browser receives is `lunar-demo serve-bench`'s measurement, not a timed test's.)"""
     scene = SceneView(server)
     scene.set_terrain(session.heightmap)
     snap = session.frame.snap
-    t0 = time.perf_counter()
-    for k in range(200):
-        s = dict(snap, position=snap["position"] + [0.01 * k, 0, 0])
-        with server.atomic():
-            scene.update(s, d_goal=1.0, episode=1, trail=k % 5 == 0)
-    per = (time.perf_counter() - t0) / 200
-    assert per < 0.005, f"{1000 * per:.2f} ms per scene update"
+    added: list[str] = []
+    api = server.scene
+    for name in [n for n in dir(api) if n.startswith("add_")]:
+        orig = getattr(api, name)
+        setattr(api, name, lambda *a, _o=orig, _n=name, **k: (added.append(_n), _o(*a, **k))[1])
+    try:
+        for k in range(200):
+            s = dict(snap, position=snap["position"] + [0.01 * k, 0, 0])
+            with server.atomic():
+                scene.update(s, d_goal=1.0, episode=1, trail=k % 5 == 0)
+    finally:
+        for name in [n for n in dir(api) if n.startswith("add_")]:
+            if name in api.__dict__:
+                delattr(api, name)
+    assert not [n for n in added if "mesh" in n], added
+    assert len(added) <= 40, f"{len(added)} new scene nodes in 200 ticks: {sorted(set(added))}"
 
 
 # ----------------------------------------------------------------------------- session
