@@ -56,6 +56,22 @@ log = logging.getLogger("lunar_demo.serve")
 
 
 # =========================================================================== the viewer
+def is_viser_notify_race(exc: BaseException) -> bool:
+    """viser's message buffer pulses its asyncio.Event from the caller's thread as well as
+    the event loop's, which now and then races the loop ("deque mutated during iteration").
+    The message itself is already queued, and the next one wakes the sender: nothing is lost."""
+    return isinstance(exc, RuntimeError) and "mutated during iteration" in str(exc)
+
+
+def report_publish_error(exc: BaseException) -> None:
+    """One log line for a failed publish: a warning for viser's harmless wake-up race (it
+    is not ours to fix, and must not fail a soak), the whole traceback for anything else."""
+    if is_viser_notify_race(exc):
+        log.warning("viser's message wake-up raced the event loop (%s); the update is queued", exc)
+    else:
+        log.error("publishing failed", exc_info=exc)
+
+
 class LabViewer:
     """A viser server showing one session to every browser; see the module docstring.
 
@@ -225,8 +241,8 @@ class LabViewer:
                     last_gui = now
                     with self._tabs_lock:
                         self._publish_gui(f)
-            except Exception:  # noqa: BLE001 - the publisher must outlive a bad frame
-                log.exception("publishing failed")
+            except Exception as exc:  # noqa: BLE001 - the publisher must outlive a bad frame
+                report_publish_error(exc)
                 self._stop.wait(0.2)
 
     def _publish_gui(self, f) -> None:

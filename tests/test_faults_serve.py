@@ -475,3 +475,18 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def test_visers_wake_up_race_is_a_warning_and_other_publish_errors_keep_their_traceback(caplog):
+    """Found by a 60-minute soak: viser's Event.set() from our thread raced its event loop
+    once in 30 minutes ("deque mutated during iteration"); the message was already queued."""
+    import logging
+
+    from lunar_demo.app.viewer import report_publish_error
+
+    with caplog.at_level(logging.WARNING, logger="lunar_demo.serve"):
+        report_publish_error(RuntimeError("deque mutated during iteration"))
+        report_publish_error(ValueError("a bad frame"))
+    (race, bad) = caplog.records
+    assert race.levelno == logging.WARNING and "raced" in race.getMessage() and race.exc_info is None
+    assert bad.levelno == logging.ERROR and bad.exc_info is not None
