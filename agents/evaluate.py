@@ -463,8 +463,6 @@ def evaluate(
 
     from lunar_demo.curricula import make_env
 
-    from .stratify import paired as pair_test
-
     # One observation at a time: more intra-op threads only fight the physics and any
     # training beside us (docs/decisions.md).
     torch.set_num_threads(torch_threads)
@@ -485,35 +483,38 @@ def evaluate(
         if own:
             env.close()
     runs_main = {v: got[("main", v)] for v in main}
-    out = {
-        **_block(main_agent, agent_spec, runs_main, stratify),
-        "stage": env.cfg.name,
-        "mode": env.cfg.mode,
-        "seed": seed,
-        "episodes_per_map": episodes_per_map,
-        "terrain": env.hm.provenance.describe() if env.hm is not None else "",
-        "wall_s": wall,
-    }
+    out = {**_block(main_agent, agent_spec, runs_main, stratify), "stage": env.cfg.name, "mode": env.cfg.mode,
+           "seed": seed, "episodes_per_map": episodes_per_map,
+           "terrain": env.hm.provenance.describe() if env.hm is not None else "", "wall_s": wall}
     base = stage.split("-")[0]
     if base in PAPER_TABLE3 and not small:
         out["paper"] = PAPER_TABLE3[base]
-    paired_out: dict[str, Any] = {}
-    if len(runs_main) == 2:
-        paired_out["greedy vs sampled"] = pair_test(runs_main["greedy"], runs_main["sampled"])
+    runs_other = {v: got[("against", v)] for v in other}
     if against:
-        other_agent = next(iter(other.values()))
-        oname = getattr(other_agent, "name", against)
-        runs_other = {v: got[("against", v)] for v in other}
-        out["against"] = _block(other_agent, against, runs_other, stratify)
-        for va, ra in runs_main.items():
-            for vb, rb in runs_other.items():
-                if va and vb and va != vb:
-                    continue  # greedy against greedy, sampled against sampled
-                paired_out[f"{_label(name, va)} vs {_label(oname, vb)}"] = pair_test(ra, rb)
+        out["against"] = _block(next(iter(other.values())), against, runs_other, stratify)
+    paired_out = _paired_runs(name, runs_main, getattr(next(iter(other.values()), None), "name", against),
+                              runs_other)
     if paired_out:
         out["paired"] = paired_out
     if record_paths:
         out["episodes_detail"] = runs_main.get("", runs_main.get("sampled"))
+    return out
+
+
+def _paired_runs(name: str, runs_main: dict[str, list], oname: Optional[str],
+                 runs_other: dict[str, list]) -> dict[str, Any]:
+    """McNemar's exact test for greedy against sampled, and for each run against the
+    ``against`` agent's run with the same actions (greedy with greedy, sampled with sampled)."""
+    from .stratify import paired as pair_test
+
+    out: dict[str, Any] = {}
+    if len(runs_main) == 2:
+        out["greedy vs sampled"] = pair_test(runs_main["greedy"], runs_main["sampled"])
+    for va, ra in runs_main.items():
+        for vb, rb in runs_other.items():
+            if va and vb and va != vb:
+                continue  # greedy against greedy, sampled against sampled
+            out[f"{_label(name, va)} vs {_label(oname, vb)}"] = pair_test(ra, rb)
     return out
 
 
