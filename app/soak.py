@@ -62,25 +62,14 @@ def run(minutes: float = 60.0, stage: str = "scene1", agent: str = "auto", mode:
     threading.Thread(target=read_log, daemon=True).start()
     client: Optional[ProtocolClient] = None
     try:
-        url = None
-        for line in proc.stdout:  # the printed URL is the "ready" signal
-            m = re.search(r"(http://\S+)", line)
-            if m and "open " in line:
-                url = m.group(1)
-                break
+        url = _served_url(proc)
         if url is None:
             proc.wait(30)
             time.sleep(0.2)  # the log reader's last lines
             res["failures"].append(f"serve exited with {proc.returncode} without serving")
             return _verdict(res, proc, episodes[0], runs)
         ws_url = url.replace("http://", "ws://")
-
-        def connect() -> ProtocolClient:
-            c = ProtocolClient(ws_url)
-            c.traffic.keep = False  # count frames only: an hour of GUI messages is not the server's memory
-            return c
-
-        client = connect()
+        client = _connect(ws_url)
         t0 = last_conn = last_sample = time.monotonic()
         base: Optional[float] = None
         n_frames = 0
@@ -98,11 +87,7 @@ def run(minutes: float = 60.0, stage: str = "scene1", agent: str = "auto", mode:
             n_frames, last_sample = n, now
             if base is None and t >= baseline_at - 1e-6:
                 base = rss
-            res["samples"].append({"t_s": round(t, 1), "rss_mb": round(rss, 1), "episodes": episodes[0],
-                                   "updates_per_s": round(updates, 1), "errors": len(errors)})
-            growth = f"  ({100 * (rss / base - 1):+.1f} % of {base:.0f} MB)" if base else ""
-            log(f"soak: t={t:6.0f} s  RSS {rss:7.1f} MB{growth}  episodes {episodes[0]:4d}  "
-                f"rover updates {updates:5.1f}/s  errors {len(errors)}")
+            _record(res, log, t, rss, base, episodes[0], updates)
             if proc.poll() is not None:
                 res["failures"].append(f"serve exited with {proc.returncode} at t={t:.0f} s")
                 break
@@ -113,29 +98,68 @@ def run(minutes: float = 60.0, stage: str = "scene1", agent: str = "auto", mode:
                 break
             if now - last_conn >= reconnect_every_s:
                 client.close()
-                client = connect()
+                client = _connect(ws_url)
                 last_conn, n_frames = now, 0
-        res["rss_baseline_mb"] = base
-        after = [s["rss_mb"] for s in res["samples"] if base is not None and s["t_s"] >= baseline_at]
-        res["rss_max_after_baseline_mb"] = max(after) if after else None
-        if base and after and max(after) > base * (1.0 + max_growth):
-            res["failures"].append(f"RSS grew {100 * (max(after) / base - 1):.1f} % after {baseline_at:.0f} s "
-                                   f"({base:.0f} → {max(after):.0f} MB; limit {100 * max_growth:.0f} %)")
+        _check_growth(res, base, baseline_at, max_growth)
     finally:
         if client is not None:
             client.close()
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-                res["failures"].append("serve did not stop within 30 s of SIGINT")
+        _stop(proc, res)
     if proc.returncode not in (0, None) and not any("exited" in f for f in res["failures"]):
         res["failures"].append(f"serve exited with {proc.returncode} after SIGINT")
     time.sleep(0.2)  # the log reader's last lines
     return _verdict(res, proc, episodes[0], runs)
+
+
+def _connect(ws_url: str):
+    """A websocket client that counts frames only: an hour of GUI messages is not the server's memory."""
+    from .browser import ProtocolClient
+
+    c = ProtocolClient(ws_url)
+    c.traffic.keep = False
+    return c
+
+
+def _record(res: dict[str, Any], log: Callable[[str], None], t: float, rss: float, base: Optional[float],
+            episodes: int, updates: float) -> None:
+    """One sample: kept in the result and printed as one line."""
+    n_err = len(res["errors"])
+    res["samples"].append({"t_s": round(t, 1), "rss_mb": round(rss, 1), "episodes": episodes,
+                           "updates_per_s": round(updates, 1), "errors": n_err})
+    growth = f"  ({100 * (rss / base - 1):+.1f} % of {base:.0f} MB)" if base else ""
+    log(f"soak: t={t:6.0f} s  RSS {rss:7.1f} MB{growth}  episodes {episodes:4d}  "
+        f"rover updates {updates:5.1f}/s  errors {n_err}")
+
+
+def _served_url(proc) -> Optional[str]:
+    """The URL ``serve`` prints once it is ready, or None when it exits first."""
+    for line in proc.stdout:
+        m = re.search(r"(http://\S+)", line)
+        if m and "open " in line:
+            return m.group(1)
+    return None
+
+
+def _check_growth(res: dict[str, Any], base: Optional[float], baseline_at: float, max_growth: float) -> None:
+    """RSS after the baseline moment against the baseline: a failure past ``max_growth``."""
+    res["rss_baseline_mb"] = base
+    after = [s["rss_mb"] for s in res["samples"] if base is not None and s["t_s"] >= baseline_at]
+    res["rss_max_after_baseline_mb"] = max(after) if after else None
+    if base and after and max(after) > base * (1.0 + max_growth):
+        res["failures"].append(f"RSS grew {100 * (max(after) / base - 1):.1f} % after {baseline_at:.0f} s "
+                               f"({base:.0f} → {max(after):.0f} MB; limit {100 * max_growth:.0f} %)")
+
+
+def _stop(proc, res: dict[str, Any]) -> None:
+    """Ctrl-C to the server, as a user would; a failure if it does not stop within 30 s."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+            res["failures"].append("serve did not stop within 30 s of SIGINT")
 
 
 def _verdict(res: dict[str, Any], proc, episodes: int, runs: Path) -> dict[str, Any]:
