@@ -11,7 +11,7 @@ import json
 import sys
 import time
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any, NoReturn, Optional
 
 import typer
 
@@ -312,6 +312,57 @@ def _split(csv_text: str) -> list[str]:
     return [s.strip() for s in csv_text.split(",") if s.strip()]
 
 
+def _interrupted(exc: KeyboardInterrupt, spec) -> NoReturn:
+    """Ctrl-C or SIGTERM during training: say what was saved and how to go on; exit 130 / 143."""
+    from lunar_demo.agents.train import Terminated
+
+    s = exc.args[0] if exc.args and isinstance(exc.args[0], dict) else {"out": spec.out}
+    term = isinstance(exc, Terminated) or s.get("signal") == "SIGTERM"
+    how = "terminated (SIGTERM)" if term else "interrupted"
+    if "timesteps" not in s:  # before learning began (e.g. while cloning A*): no checkpoint yet
+        _log(f"{how} before training began: {s['out']} holds no checkpoint to resume; "
+             "remove it and start the run again")
+    else:
+        _log(f"{how}: saved {s['timesteps']} steps to {s['out']}; "
+             f"continue with `lunar-demo train --resume {s['out']}`")
+    raise SystemExit(143 if term else 130)
+
+
+def _train_with_bar(spec, resume: bool) -> dict[str, Any]:
+    """Run the training with a progress bar on a terminal, one line per 30 s in a log."""
+    from lunar_demo.agents.train import train as run_train
+
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+    from rich.console import Console
+
+    console = Console(stderr=True)
+    with Progress(
+        TextColumn("[bold]{task.fields[stage]}"), BarColumn(), TextColumn("{task.completed:>9,.0f}/{task.total:,.0f}"),
+        TextColumn("success {task.fields[succ]:>5}  {task.fields[fps]:>5} steps/s  ep {task.fields[eps]}"),
+        TimeElapsedColumn(), TimeRemainingColumn(), console=console, transient=False,
+    ) as bar:
+        task = bar.add_task("train", total=spec.timesteps, stage="…", succ="—", fps="—", eps=0)
+        last_line = [0.0]
+
+        def on_progress(d: dict[str, Any]) -> None:
+            if not console.is_terminal and time.monotonic() - last_line[0] > 30:  # logs, nohup
+                last_line[0] = time.monotonic()
+                _log(f"train: {d['timesteps']}/{d['total']} steps, {d['stage']}, success "
+                     f"{100 * d['success_rate']:.0f}% over the window, {d['fps']:.0f} steps/s, {d['episodes']} episodes")
+            bar.update(task, completed=d["timesteps"], total=d["total"], stage=d["stage"],
+                       succ=f"{100 * d['success_rate']:.0f}%", fps=f"{d['fps']:.0f}", eps=d["episodes"])
+            if "event" in d:
+                if console.is_terminal:
+                    console.log(d["event"])
+                else:  # logs: one unwrapped line per event
+                    _log(f"train: {d['event']}")
+
+        try:
+            return run_train(spec, resume=resume, progress=on_progress)
+        except KeyboardInterrupt as exc:
+            _interrupted(exc, spec)
+
+
 @app.command()
 def train(
     algo: str = typer.Option("ppo", help="ppo or dqn."),
@@ -343,7 +394,7 @@ def train(
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
 ) -> None:
     """Train PPO or DQN through curriculum stages; checkpoints, TensorBoard, Ctrl-C and SIGTERM save."""
-    from lunar_demo.agents.train import TrainSpec, train as run_train
+    from lunar_demo.agents.train import TrainSpec
 
     if resume is not None:
         spec = TrainSpec(out=str(resume), command=f"lunar-demo train --resume {resume}")
@@ -380,46 +431,7 @@ def train(
     from lunar_demo.agents.train import check_run
 
     check_run(spec, resume=resume is not None)  # a bad folder, range or checkpoint fails before the bar shows
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-    from rich.console import Console
-
-    console = Console(stderr=True)
-    with Progress(
-        TextColumn("[bold]{task.fields[stage]}"), BarColumn(), TextColumn("{task.completed:>9,.0f}/{task.total:,.0f}"),
-        TextColumn("success {task.fields[succ]:>5}  {task.fields[fps]:>5} steps/s  ep {task.fields[eps]}"),
-        TimeElapsedColumn(), TimeRemainingColumn(), console=console, transient=False,
-    ) as bar:
-        task = bar.add_task("train", total=spec.timesteps, stage="…", succ="—", fps="—", eps=0)
-        last_line = [0.0]
-
-        def on_progress(d: dict[str, Any]) -> None:
-            if not console.is_terminal and time.monotonic() - last_line[0] > 30:  # logs, nohup
-                last_line[0] = time.monotonic()
-                _log(f"train: {d['timesteps']}/{d['total']} steps, {d['stage']}, success "
-                     f"{100 * d['success_rate']:.0f}% over the window, {d['fps']:.0f} steps/s, {d['episodes']} episodes")
-            bar.update(task, completed=d["timesteps"], total=d["total"], stage=d["stage"],
-                       succ=f"{100 * d['success_rate']:.0f}%", fps=f"{d['fps']:.0f}", eps=d["episodes"])
-            if "event" in d:
-                if console.is_terminal:
-                    console.log(d["event"])
-                else:  # logs: one unwrapped line per event
-                    _log(f"train: {d['event']}")
-
-        try:
-            summary = run_train(spec, resume=resume is not None, progress=on_progress)
-        except KeyboardInterrupt as exc:
-            from lunar_demo.agents.train import Terminated
-
-            s = exc.args[0] if exc.args and isinstance(exc.args[0], dict) else {"out": spec.out}
-            term = isinstance(exc, Terminated) or s.get("signal") == "SIGTERM"
-            how = "terminated (SIGTERM)" if term else "interrupted"
-            if "timesteps" not in s:  # before learning began (e.g. while cloning A*): no checkpoint yet
-                _log(f"{how} before training began: {s['out']} holds no checkpoint to resume; "
-                     "remove it and start the run again")
-            else:
-                _log(f"{how}: saved {s['timesteps']} steps to {s['out']}; "
-                     f"continue with `lunar-demo train --resume {s['out']}`")
-            raise SystemExit(143 if term else 130)
+    summary = _train_with_bar(spec, resume is not None)
     bc = summary.get("behaviour_cloning")
     cloned = (f"cloned {bc.get('config', {}).get('expert', 'astar')} from {bc['episodes']} demonstrations ({bc['samples']} steps, final accuracy "
               f"{100 * bc['final']['accuracy']:.1f}%) in {bc['wall_s']:.0f} s; " if bc else "")
