@@ -7,7 +7,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 from types import ModuleType
-from typing import Any, Optional
+from typing import Any, Callable, NoReturn, Optional
 
 import typer
 
@@ -157,34 +157,14 @@ def sweep(
 ) -> None:
     """What-if sweep: a train + held-out eval per trial over a grid or search of env settings and
     hyperparameters, on an Optuna study (resumable; `optuna-dashboard STORAGE` shows it)."""
-    from lunar_demo.agents.sweep import BACKENDS, OBJECTIVES, SweepError, SweepSpec, check_ray_address, format_sweep, run_sweep
+    from lunar_demo.agents.sweep import SweepError, SweepSpec, run_sweep
     cli = _cli()
-    UserError, _check_mode, _emit, _log, _split = cli.UserError, cli._check_mode, cli._emit, cli._log, cli._split
+    UserError, _check_mode, _log, _split = cli.UserError, cli._check_mode, cli._log, cli._split
     parse_hyper, parse_settings = cli.parse_hyper, cli.parse_settings
-    from lunar_demo.curricula import stage_names
-
-    st = _split(stages)
-    valid = stage_names()
-    bad = [s for s in st + ([eval_stage] if eval_stage else []) if s not in valid]
-    if not st or bad:
-        raise UserError(f"unknown stage(s) {', '.join(bad) or repr(stages)}; valid stages are: {', '.join(valid)}")
+    st = _stages(UserError, _split(stages), stages, eval_stage)
     _check_mode(mode)
     _check_mode(eval_mode)
-    if algo not in ("ppo", "dqn"):
-        raise UserError(f"unknown algorithm '{algo}'; use ppo or dqn")
-    if backend not in BACKENDS:
-        raise UserError(f"unknown backend '{backend}'; use {' or '.join(BACKENDS)}")
-    if ray_address and backend != "ray":
-        raise UserError("--ray-address needs --backend ray")
-    if objective not in OBJECTIVES:
-        raise UserError(f"unknown objective '{objective}'; use {' or '.join(OBJECTIVES)}")
-    if grid and search:
-        raise UserError("give --grid or --search, not both: a grid runs every combination, a search samples --trials points")
-    if not grid and not search:
-        raise UserError("nothing to sweep: give --grid NAME=V1,V2 (e.g. --grid reward.alpha_s=0,0.5,1) or "
-                        "--search NAME=LO:HI --trials K")
-    if trials is not None and not search:
-        raise UserError("--trials is for --search; a --grid runs every combination of its values")
+    _check_choices(UserError, algo, backend, ray_address, objective, grid, search, trials)
     g, kinds = parse_grid(grid, algo, preset)
     s, skinds = parse_search(search, algo, preset)
     kinds.update(skinds)
@@ -193,21 +173,9 @@ def sweep(
     clash = [n for n in list(g) + list(s) if n in hyper or (kinds[n] == "env" and _has(overrides, n))]
     if clash:
         raise UserError(f"{', '.join(clash)} is both swept and fixed (--set/--hp); drop one of them")
-    init_path = ""
-    if init is not None:
-        from lunar_demo.agents.evaluate import resolve_agent_path
-
-        init_path = str(resolve_agent_path(str(init)).resolve())
+    init_path = _init_path(init)
     if backend == "ray":
-        import importlib.util
-
-        if importlib.util.find_spec("ray") is None:
-            raise UserError("--backend ray needs Ray, an extra: pip install \"lunar-demo[ray]\" (or pip install "
-                            "\"ray[default]\"), or use --backend local")
-        try:
-            check_ray_address(ray_address or "")
-        except SweepError as exc:
-            raise UserError(str(exc)) from None
+        _check_ray(UserError, ray_address or "")
     spec = SweepSpec(
         stages=st, timesteps=timesteps, grid=g, search=s, kinds=kinds, trials=trials or 8, objective=objective,
         seeds=seeds, eval_episodes=eval_episodes, eval_stage=eval_stage or "", eval_mode=eval_mode, mode=mode,
@@ -225,31 +193,7 @@ def sweep(
                   TimeElapsedColumn(), console=console, transient=False, disable=not console.is_terminal) as bar:
         task = bar.add_task("sweep", total=None, running=0, failed=0, eta="—")
 
-        def on_progress(d: dict[str, Any]) -> None:
-            if d.get("event") == "plan":
-                line = (f"sweep: study {d['study']} ({d['storage']}): {d['to_run']} trial(s) to run, {d['complete']} "
-                        f"complete" + (f", {d['stale_failed']} left running by a stopped sweep marked failed"
-                                        if d["stale_failed"] else "")
-                        + f"; {d['jobs']} at once ({d['backend']})")
-                if console.is_terminal:
-                    console.log(line)
-                else:
-                    _log(line)
-                return
-            bar.update(task, completed=d["done"], total=d["total"], running=d["running"], failed=d["failed"],
-                       eta=_duration(d["eta_s"]))
-            row = d.get("trial")
-            if row is None:
-                return
-            p = ", ".join(f"{k}={v}" for k, v in row["params"].items())
-            what = (f"success {100 * row['success_rate']:.0f}%, slip {row['slip_rate_measured']:.4f}"
-                    if row["state"] == "COMPLETE" else f"FAILED ({(row['error'] or '').splitlines()[-1][:200]}; log {row['log']})")
-            line = (f"sweep: trial {row['number']} ({p}, seed {row['seed']}): {what}, {row['wall_s']:.0f} s; "
-                    f"{d['done']}/{d['total']} done, {d['running']} running, ETA {_duration(d['eta_s'])}")
-            if console.is_terminal:
-                console.log(line)
-            else:
-                _log(line)
+        on_progress = _progress_printer(console, bar, task, _log)
 
         t0 = time.perf_counter()
         try:
@@ -257,12 +201,114 @@ def sweep(
         except SweepError as exc:
             raise UserError(str(exc)) from None
         except KeyboardInterrupt as exc:
-            info = exc.args[0] if exc.args and isinstance(exc.args[0], dict) else {}
-            term = info.get("signal") == "SIGTERM"
-            _log(f"{'terminated (SIGTERM)' if term else 'interrupted'}: {info.get('ran', 0)} trial(s) finished and "
-                 f"kept, {info.get('failed', 0)} marked failed in study {spec.study} ({spec.storage}); run the same "
-                 "command again to run what is missing")
-            raise SystemExit(143 if term else 130)
+            _interrupted(exc, spec, _log)
+    _report(res, spec, plot, as_json, t0, cli)
+
+
+def _stages(UserError, st: list[str], text: str, eval_stage: Optional[str]) -> list[str]:
+    """The training stages (and the eval stage), each a known curriculum stage."""
+    from lunar_demo.curricula import stage_names
+
+    valid = stage_names()
+    bad = [s for s in st + ([eval_stage] if eval_stage else []) if s not in valid]
+    if not st or bad:
+        raise UserError(f"unknown stage(s) {', '.join(bad) or repr(text)}; valid stages are: {', '.join(valid)}")
+    return st
+
+
+def _init_path(init: Optional[Path]) -> str:
+    """The absolute folder of ``--init`` (a shipped name or a folder), or ""."""
+    if init is None:
+        return ""
+    from lunar_demo.agents.evaluate import resolve_agent_path
+
+    return str(resolve_agent_path(str(init)).resolve())
+
+
+def _check_ray(UserError, address: str) -> None:
+    """Ray installed (an extra) and, with ``--ray-address``, reachable."""
+    import importlib.util
+
+    from lunar_demo.agents.sweep import SweepError, check_ray_address
+
+    if importlib.util.find_spec("ray") is None:
+        raise UserError("--backend ray needs Ray, an extra: pip install \"lunar-demo[ray]\" (or pip install "
+                        "\"ray[default]\"), or use --backend local")
+    try:
+        check_ray_address(address)
+    except SweepError as exc:
+        raise UserError(str(exc)) from None
+
+
+def _interrupted(exc: KeyboardInterrupt, spec, _log: Callable[[str], None]) -> NoReturn:
+    """Ctrl-C or SIGTERM: what was kept, and that the same command goes on; exit 130 / 143."""
+    info = exc.args[0] if exc.args and isinstance(exc.args[0], dict) else {}
+    term = info.get("signal") == "SIGTERM"
+    _log(f"{'terminated (SIGTERM)' if term else 'interrupted'}: {info.get('ran', 0)} trial(s) finished and "
+         f"kept, {info.get('failed', 0)} marked failed in study {spec.study} ({spec.storage}); run the same "
+         "command again to run what is missing")
+    raise SystemExit(143 if term else 130)
+
+
+def _check_choices(UserError, algo, backend, ray_address, objective, grid, search, trials) -> None:
+    """The flags that take one of a few values, and the combinations that make no sense."""
+    from lunar_demo.agents.sweep import BACKENDS, OBJECTIVES
+
+    if algo not in ("ppo", "dqn"):
+        raise UserError(f"unknown algorithm '{algo}'; use ppo or dqn")
+    if backend not in BACKENDS:
+        raise UserError(f"unknown backend '{backend}'; use {' or '.join(BACKENDS)}")
+    if ray_address and backend != "ray":
+        raise UserError("--ray-address needs --backend ray")
+    if objective not in OBJECTIVES:
+        raise UserError(f"unknown objective '{objective}'; use {' or '.join(OBJECTIVES)}")
+    if grid and search:
+        raise UserError("give --grid or --search, not both: a grid runs every combination, a search samples --trials points")
+    if not grid and not search:
+        raise UserError("nothing to sweep: give --grid NAME=V1,V2 (e.g. --grid reward.alpha_s=0,0.5,1) or "
+                        "--search NAME=LO:HI --trials K")
+    if trials is not None and not search:
+        raise UserError("--trials is for --search; a --grid runs every combination of its values")
+
+
+def _progress_printer(console, bar, task, _log: Callable[[str], None]) -> Callable[[dict[str, Any]], None]:
+    """The sweep's progress callback: the plan first, then a bar on a terminal and one line per
+    finished trial (in a log, lines only)."""
+
+    def on_progress(d: dict[str, Any]) -> None:
+        if d.get("event") == "plan":
+            line = (f"sweep: study {d['study']} ({d['storage']}): {d['to_run']} trial(s) to run, {d['complete']} "
+                    f"complete" + (f", {d['stale_failed']} left running by a stopped sweep marked failed"
+                                    if d["stale_failed"] else "")
+                    + f"; {d['jobs']} at once ({d['backend']})")
+            if console.is_terminal:
+                console.log(line)
+            else:
+                _log(line)
+            return
+        bar.update(task, completed=d["done"], total=d["total"], running=d["running"], failed=d["failed"],
+                   eta=_duration(d["eta_s"]))
+        row = d.get("trial")
+        if row is None:
+            return
+        p = ", ".join(f"{k}={v}" for k, v in row["params"].items())
+        what = (f"success {100 * row['success_rate']:.0f}%, slip {row['slip_rate_measured']:.4f}"
+                if row["state"] == "COMPLETE" else f"FAILED ({(row['error'] or '').splitlines()[-1][:200]}; log {row['log']})")
+        line = (f"sweep: trial {row['number']} ({p}, seed {row['seed']}): {what}, {row['wall_s']:.0f} s; "
+                f"{d['done']}/{d['total']} done, {d['running']} running, ETA {_duration(d['eta_s'])}")
+        if console.is_terminal:
+            console.log(line)
+        else:
+            _log(line)
+
+    return on_progress
+
+
+def _report(res: dict[str, Any], spec, plot: Optional[Path], as_json: bool, t0: float, cli: ModuleType) -> None:
+    """Plots, the report (JSON or a table) and, when trials failed, exit 1 naming the first."""
+    from lunar_demo.agents.sweep import format_sweep
+
+    _emit, _log = cli._emit, cli._log
     run = res.pop("run")
     plots = []
     if plot is not None:
