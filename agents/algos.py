@@ -147,6 +147,7 @@ def make_model(algo: str, cfg, env, seed: int, tensorboard_log: str | None = Non
     """Build the SB3 model for ``algo`` with preset ``cfg`` on ``env``."""
     extractor, hidden = network(cfg.network)
     fx_kwargs = dict(heading_gain=float(cfg.heading_gain))
+    common = dict(seed=seed, tensorboard_log=tensorboard_log, device=device, verbose=0)
     if algo == "ppo":
         policy_kwargs = dict(
             features_extractor_class=extractor,
@@ -156,44 +157,20 @@ def make_model(algo: str, cfg, env, seed: int, tensorboard_log: str | None = Non
             actor_lr_scale=cfg.actor_lr / cfg.critic_lr,
         )
         return DualLrPPO(
-            DualLrActorCriticPolicy,
-            env,
-            learning_rate=cfg.critic_lr,
-            n_steps=cfg.n_steps,
-            batch_size=cfg.batch_size,
-            n_epochs=cfg.n_epochs,
-            gamma=cfg.gamma,
-            gae_lambda=cfg.gae_lambda,
-            clip_range=cfg.clip_range,
-            ent_coef=cfg.ent_coef,
-            vf_coef=cfg.vf_coef,
-            max_grad_norm=cfg.max_grad_norm,
-            policy_kwargs=policy_kwargs,
-            seed=seed,
-            tensorboard_log=tensorboard_log,
-            device=device,
-            verbose=0,
+            DualLrActorCriticPolicy, env, learning_rate=cfg.critic_lr, n_steps=cfg.n_steps,
+            batch_size=cfg.batch_size, n_epochs=cfg.n_epochs, gamma=cfg.gamma, gae_lambda=cfg.gae_lambda,
+            clip_range=cfg.clip_range, ent_coef=cfg.ent_coef, vf_coef=cfg.vf_coef,
+            max_grad_norm=cfg.max_grad_norm, policy_kwargs=policy_kwargs, **common,
         )
     if algo == "dqn":
         policy_kwargs = dict(features_extractor_class=extractor, features_extractor_kwargs=fx_kwargs,
                              net_arch=list(hidden))
         return DQN(
-            "MultiInputPolicy",
-            env,
-            learning_rate=cfg.learning_rate,
-            buffer_size=cfg.buffer_size,
-            batch_size=cfg.batch_size,
-            gamma=cfg.gamma,
-            learning_starts=cfg.learning_starts,
-            train_freq=cfg.train_freq,
-            target_update_interval=cfg.target_update_interval,
-            exploration_fraction=cfg.exploration_fraction,
-            exploration_final_eps=cfg.exploration_final_eps,
-            policy_kwargs=policy_kwargs,
-            seed=seed,
-            tensorboard_log=tensorboard_log,
-            device=device,
-            verbose=0,
+            "MultiInputPolicy", env, learning_rate=cfg.learning_rate, buffer_size=cfg.buffer_size,
+            batch_size=cfg.batch_size, gamma=cfg.gamma, learning_starts=cfg.learning_starts,
+            train_freq=cfg.train_freq, target_update_interval=cfg.target_update_interval,
+            exploration_fraction=cfg.exploration_fraction, exploration_final_eps=cfg.exploration_final_eps,
+            policy_kwargs=policy_kwargs, **common,
         )
     raise ValueError(f"unknown algorithm '{algo}'; valid algorithms are: ppo, dqn")
 

@@ -477,21 +477,33 @@ def _check_agent_spec(spec: str, what: str = "--agent") -> None:
         raise UserError(f"{what}: {exc}") from None
 
 
+#: Options eval and compare share (one definition, one help text).
+_SEED_OPT = typer.Option(0, help="First episode seed; the same seeds give every agent the same tasks.")
+_SMALL_OPT = typer.Option(False, help="Use the stages' small variants.")
+_MODE_OPT = typer.Option("physics", help="Dynamics: physics (measured slip) or kinematic.")
+_PER_MAP_OPT = typer.Option(4, min=1, help="Tasks per procedural map (SPEC: at most 4, so results spread over many maps).")
+_STRATIFY_OPT = typer.Option(False, "--stratify", help="Also report success on 'clear' and 'hazard-crossing' tasks "
+                             "(straight rover-wide corridor steeper than θ_max or not).")
+_GREEDY_OPT = typer.Option(None, "--greedy/--sample", help="Same as --actions greedy / --actions sampled.")
+_WORKERS_OPT = typer.Option(1, min=1, help="Processes that share the tasks (the figures do not depend on it); up to your cores.")
+_JSON_OPT = typer.Option(False, "--json", help="Print one JSON object on stdout.")
+
+
 @app.command("eval")
 def eval_cmd(
     agent: str = typer.Option(..., help=f"The agent: {_AGENT_HELP}."),
     stage: str = typer.Option("scene1", help="Stage to evaluate on."),
     episodes: int = typer.Option(200, min=1, help="Episodes (fixed seeds: seed, seed+1, …)."),
-    seed: int = typer.Option(0, help="First episode seed; the same seeds give every agent the same tasks."),
-    mode: str = typer.Option("physics", help="Dynamics: physics (measured slip) or kinematic."),
-    small: bool = typer.Option(False, help="Use the stage's small variant."),
-    episodes_per_map: int = typer.Option(4, min=1, help="Tasks per procedural map (SPEC: at most 4, so results spread over many maps)."),
-    stratify: bool = typer.Option(False, "--stratify", help="Also report success on 'clear' and 'hazard-crossing' tasks (straight rover-wide corridor steeper than θ_max or not)."),
+    seed: int = _SEED_OPT,
+    mode: str = _MODE_OPT,
+    small: bool = _SMALL_OPT,
+    episodes_per_map: int = _PER_MAP_OPT,
+    stratify: bool = _STRATIFY_OPT,
     actions: Optional[str] = typer.Option(None, help="Stochastic policies (PPO): greedy, sampled, or both (one report, same tasks, with a paired test). Default: PPO samples, DQN is greedy."),
-    greedy: Optional[bool] = typer.Option(None, "--greedy/--sample", help="Same as --actions greedy / --actions sampled."),
+    greedy: Optional[bool] = _GREEDY_OPT,
     against: Optional[str] = typer.Option(None, help="A second agent run on the same tasks, for a paired comparison (McNemar's exact p)."),
-    workers: int = typer.Option(1, min=1, help="Processes that share the tasks (the figures do not depend on it); up to your cores."),
-    as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
+    workers: int = _WORKERS_OPT,
+    as_json: bool = _JSON_OPT,
 ) -> None:
     """Table 3's figures for one agent: success, path length, slip (measured and model), attitude."""
     from lunar_demo.agents.evaluate import evaluate, format_eval
@@ -540,17 +552,17 @@ def compare(
                                f"a spec is {_AGENT_HELP}."),
     stage: str = typer.Option("test1..test5", help="Stages: a list or a range like test1..test5."),
     episodes: int = typer.Option(10, min=1, help="Start/goal pairs per stage (the paper uses 10)."),
-    seed: int = typer.Option(0, help="First seed; all agents get the same tasks."),
-    mode: str = typer.Option("physics", help="Dynamics: physics or kinematic."),
-    small: bool = typer.Option(False, help="Use the stages' small variants."),
-    episodes_per_map: int = typer.Option(4, min=1, help="Tasks per procedural map (SPEC: at most 4)."),
-    stratify: bool = typer.Option(False, "--stratify", help="Also report success on 'clear' and 'hazard-crossing' tasks."),
+    seed: int = _SEED_OPT,
+    mode: str = _MODE_OPT,
+    small: bool = _SMALL_OPT,
+    episodes_per_map: int = _PER_MAP_OPT,
+    stratify: bool = _STRATIFY_OPT,
     actions: Optional[str] = typer.Option(None, help="Stochastic policies (PPO): greedy, sampled, or both (each appears twice, 'NAME (greedy)' and 'NAME (sampled)')."),
-    greedy: Optional[bool] = typer.Option(None, "--greedy/--sample", help="Same as --actions greedy / --actions sampled."),
+    greedy: Optional[bool] = _GREEDY_OPT,
     plot: Optional[Path] = typer.Option(None, help="Write Figure 7/9-style PNGs into this folder."),
     run: Optional[Path] = typer.Option(None, help="A training run folder whose episodes.csv to plot (Figure 7)."),
-    workers: int = typer.Option(1, min=1, help="Processes that share the tasks (the figures do not depend on it); up to your cores."),
-    as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
+    workers: int = _WORKERS_OPT,
+    as_json: bool = _JSON_OPT,
 ) -> None:
     """Table 5: agents side by side on the test scenes, the paper's numbers beside ours."""
     from lunar_demo.agents.evaluate import compare as run_compare, format_compare
