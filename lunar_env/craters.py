@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .config import CraterConfig
-from .sfd import Extent, box_distance, check_sfd, expected_count, poisson_count, sample_power_law
+from .sfd import Extent, box_distance, check_sfd, scatter
 from .terrain import TerrainError
 
 # The pre-impact surface under a crater is read on this rim annulus [r/R].
@@ -58,17 +58,9 @@ def draw_craters(cfg: CraterConfig, rng: np.random.Generator, extent: Extent) ->
     if not (0.0 <= cfg.degradation_max <= 1.0):
         raise TerrainError(f"terrain.craters.degradation_max must be in [0, 1], got {cfg.degradation_max}")
     xmin, xmax, ymin, ymax = extent
-    margin = cfg.flank_extent * cfg.d_max / 2.0
-    wx, wy = xmax - xmin + 2 * margin, ymax - ymin + 2 * margin
     # Trask (1966) equilibrium by default: k = 10^-1.1 ≈ 0.079 per m², b = 2 (D in m).
-    k = cfg.density_scale * cfg.density_k
-    mean = expected_count(k, cfg.exponent, cfg.d_min, cfg.d_max, wx * wy) if cfg.density_scale > 0 else 0.0
-    n = poisson_count(rng, mean, "craters", "raise terrain.craters.d_min or lower density_scale")
-    # Always draw the same fields in the same order, so a seed's crater field is one
-    # reproducible sequence whatever n is.
-    d = sample_power_law(rng, n, cfg.d_min, cfg.d_max, cfg.exponent) if n else np.zeros(0)
-    x = xmin - margin + rng.random(n) * wx
-    y = ymin - margin + rng.random(n) * wy
+    n, d, x, y = scatter(rng, cfg, extent, cfg.flank_extent * cfg.d_max / 2.0, "craters",
+                         "raise terrain.craters.d_min or lower density_scale")
     jitter = rng.uniform(-cfg.depth_ratio_jitter, cfg.depth_ratio_jitter, n)
     age = rng.random(n)
     keep = box_distance(x, y, extent) < cfg.flank_extent * d / 2.0

@@ -40,7 +40,7 @@ import scipy.fft
 
 from .config import CourseConfig, CraterConfig, RockConfig, TerrainConfig
 from .craters import Craters, crater_profile, draw_craters, stamp_crater, stamp_craters
-from .sfd import Extent, box_distance, check_sfd, expected_count, poisson_count, sample_power_law
+from .sfd import Extent, box_distance, check_sfd, expected_count, sample_power_law, scatter
 from .terrain import HeightMap, Provenance, TerrainError, check_memory
 
 __all__ = [
@@ -104,15 +104,8 @@ def draw_rocks(cfg: RockConfig, rng: np.random.Generator, extent: Extent) -> Roc
     """
     check_sfd("rocks", cfg.d_min, cfg.d_max, cfg.exponent, cfg.density_scale)
     xmin, xmax, ymin, ymax = extent
-    margin = cfg.d_max / 2.0
-    wx, wy = xmax - xmin + 2 * margin, ymax - ymin + 2 * margin
     # Rock SFD power law of RockConfig by default: k = 0.0003 per m², b = 2.482 (D in m).
-    k = cfg.density_scale * cfg.density_k
-    mean = expected_count(k, cfg.exponent, cfg.d_min, cfg.d_max, wx * wy) if cfg.density_scale > 0 else 0.0
-    n = poisson_count(rng, mean, "rocks", "raise terrain.rocks.d_min or lower density_scale")
-    d = sample_power_law(rng, n, cfg.d_min, cfg.d_max, cfg.exponent) if n else np.zeros(0)
-    x = xmin - margin + rng.random(n) * wx
-    y = ymin - margin + rng.random(n) * wy
+    n, d, x, y = scatter(rng, cfg, extent, cfg.d_max / 2.0, "rocks", "raise terrain.rocks.d_min or lower density_scale")
     keep = box_distance(x, y, extent) < d / 2.0
     d, x, y = d[keep], x[keep], y[keep]
     return Rocks(x, y, d, cfg.height_ratio * d)

@@ -82,6 +82,22 @@ def poisson_count(rng: np.random.Generator, mean: float, what: str, fix: str) ->
     return int(rng.poisson(mean)) if mean > 0 else 0
 
 
+def scatter(rng: np.random.Generator, cfg, extent: Extent, margin: float, what: str, fix: str):
+    """Diameters and centres of a size-frequency distribution over ``extent`` grown by
+    ``margin`` (so bodies just outside still reach in): the count is Poisson with the
+    expected number of ``cfg`` (density_k · density_scale, exponent, d_min, d_max) over
+    that area. Always the same draws in the same order, so a seed is one sequence."""
+    xmin, xmax, ymin, ymax = extent
+    wx, wy = xmax - xmin + 2 * margin, ymax - ymin + 2 * margin
+    k = cfg.density_scale * cfg.density_k
+    mean = expected_count(k, cfg.exponent, cfg.d_min, cfg.d_max, wx * wy) if cfg.density_scale > 0 else 0.0
+    n = poisson_count(rng, mean, what, fix)
+    d = sample_power_law(rng, n, cfg.d_min, cfg.d_max, cfg.exponent) if n else np.zeros(0)
+    x = xmin - margin + rng.random(n) * wx
+    y = ymin - margin + rng.random(n) * wy
+    return n, d, x, y
+
+
 def box_distance(x: np.ndarray, y: np.ndarray, extent: Extent) -> np.ndarray:
     """Distance [m] from points to the rectangle ``extent`` (0 inside)."""
     xmin, xmax, ymin, ymax = extent
