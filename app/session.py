@@ -143,6 +143,7 @@ class LabSession:
 
     def close(self) -> None:
         """Stop playback, jobs and training; release the env."""
+        self.stop_ab()
         self.playback.stop()
         self.jobs.close()
         self.catalog.close()
@@ -302,3 +303,17 @@ class LabSession:
         label, current = self.stage_label(), self.agent_label
         self.playback.put(pb.Capture(lambda task: self.jobs.compare(task, label, current)))
         return self.say("compare: PPO, DQN and A* from this episode's start and goal…")
+
+    # ================================================================ side by side (app/ab.py)
+    ab = None  # the A/B pair (app.ab.ABRun) last started, or None
+
+    def start_ab(self, label: str, settings: Optional[dict[str, Any]] = None) -> str:
+        """Run a second rover B (agent ``label``, ``settings`` on top of A's) on the same tasks."""
+        from . import ab
+
+        return ab.start(self, label, settings)
+
+    def stop_ab(self) -> str:
+        from . import ab
+
+        return ab.stop(self)
