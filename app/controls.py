@@ -122,6 +122,12 @@ TABS: dict[str, tuple[Union[str, Control], ...]] = {
         C("paper", "button", "Restore the paper's values", "Every setting above back to the paper's value "
           "(Table 2, Eq. 6; the project's default where the paper gives none)",
           on=lambda c, v: c.session.restore_paper()),
+        C("rescore_pin", "checkbox", "Pin the re-scored task", "Keep this task in the what-if table below "
+          "(new episodes are not taken); moving α_s or A–D re-scores it", initial=lambda c: c.session.rescore.pinned,
+          on=lambda c, v: c.session.set_rescore_pin(v), shown=lambda c: c.session.rescore.pinned),
+        C("rescore_paths", "checkbox", "Draw the re-scored paths", "The what-if table's paths in the 3D view",
+          initial=lambda c: c.session.rescore_paths_shown, on=lambda c, v: c.session.set_rescore_paths(v),
+          shown=lambda c: c.session.rescore_paths_shown),
     ),
     "Train": (
         C("algo", "dropdown", "Algorithm", options=("ppo", "dqn")),

@@ -144,6 +144,8 @@ class LabSession:
     def close(self) -> None:
         """Stop playback, jobs and training; release the env."""
         self.stop_ab()
+        if self.__dict__.get("_rescore") is not None:
+            self._rescore.close()
         self.playback.stop()
         self.jobs.close()
         self.catalog.close()
@@ -317,3 +319,28 @@ class LabSession:
         from . import ab
 
         return ab.stop(self)
+
+    # ================================================================ what-if re-scoring (app/rescore.py)
+    rescore_paths_shown = True  # the candidate paths are drawn in the 3D view
+
+    @property
+    def rescore(self):
+        """The what-if re-scorer (made on first use; its own thread plans and scores)."""
+        if self.__dict__.get("_rescore") is None:
+            from .rescore import Rescorer
+
+            self._rescore = Rescorer(lambda: self.settings_model.pending, lambda: self.versions.settings)
+        return self._rescore
+
+    def rescore_observe(self, frame: Frame) -> None:
+        """The viewer's frame for the re-scorer (an ended episode becomes its task unless pinned)."""
+        self.rescore.observe(frame, self.heightmap, self.versions.map, self.stage_label())
+
+    def set_rescore_pin(self, on: bool) -> str:
+        self.rescore.pinned = bool(on)
+        return ("re-scoring keeps this task: move α_s or A–D and watch the ranking" if on
+                else "re-scoring takes each episode as it ends")
+
+    def set_rescore_paths(self, on: bool) -> str:
+        self.rescore_paths_shown = bool(on)
+        return "re-scored paths drawn" if on else "re-scored paths hidden"
