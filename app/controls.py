@@ -163,6 +163,8 @@ def add_control(gui, ctl: Control, c: "ClientControls", order: float, disabled: 
     if ctl.kind == "dropdown":
         return gui.add_dropdown(ctl.label, options, initial_value=value, **kw)
     if ctl.kind == "slider":
+        if disabled:  # viser 1.1 draws a slider's number box without its disabled state: a locked box instead
+            return gui.add_number(ctl.label, value, step=ctl.step, **kw)
         return gui.add_slider(ctl.label, ctl.lo, ctl.hi, ctl.step, value, **kw)
     if ctl.kind == "number":
         return gui.add_number(ctl.label, value, min=ctl.lo, max=ctl.hi, step=ctl.step, **kw)
@@ -202,7 +204,7 @@ class ClientControls:
                     ctl = setting_control(ctl) if isinstance(ctl, str) else ctl
                     handle = add_control(self.gui, ctl, self, order, disabled=off and ctl.operator_only)
                     setattr(self, ctl.attr, handle)
-                    if ctl.on is not None:
+                    if ctl.on is not None or (off and ctl.operator_only):  # a visitor's forced change snaps back
                         self._wire(handle, ctl)
                     if ctl.shown is not None:
                         self.shown.append((ctl, handle))
@@ -224,8 +226,11 @@ class ClientControls:
                     "runs the lab.</small>")
         if self.operator:
             return "<small>**Operator**: you may change settings, train and save.</small>"
+        why = a.why_watching(self.client.client_id)
+        stale = f" This browser's operator cookie was not accepted ({why.removeprefix('its ')}): open the " \
+            "operator URL again." if "cookie" in why else ""
         return ("<small>**Watching** (read-only): controls are locked. The lecturer's browser holds the operator "
-                "token; with it, paste it into 'Operator token' below.</small>")
+                f"token; with it, paste it into 'Operator token' below.{stale}</small>")
 
     def _watch_only_text(self) -> str:
         if self.viewer.access.required:
@@ -233,18 +238,24 @@ class ClientControls:
         return (f"This page did not come from this lab's local address; open http://127.0.0.1:"
                 f"{self.viewer.access.port}/ on the lab's machine to change settings.")
 
-    def _refuse(self, event) -> None:
-        """A watch-only browser sent a change: log and notify (rate-limited), show the truth again."""
+    def _refuse(self, event, ctl: Optional[Control] = None, handle=None) -> None:
+        """A watch-only browser sent a change: log and notify (rate-limited), show the lab's value again."""
         now = time.monotonic()
         if now - self._refused_at > 10.0:  # one line per browser per 10 s, not a flood
             self._refused_at = now
             log.warning("refused a change from watch-only browser %s", event.client_id)
+        self.sync(force=True)
+        back = ""
+        if ctl is not None and handle is not None and ctl.kind not in ("button", "buttons"):
+            if ctl.shown is None and ctl.attr != "agent":  # per-browser inputs (seed, training inputs): their start
+                handle.value = ctl.initial(self)
+            back = f" '{ctl.label}' is back at the lab's value, {_show(handle.value)}."
         # A notification is a new message each time: one per browser per 2 s, so a
         # client that floods changes and never reads cannot pile them up.
         if event.client is not None and now - self._notified_at > 2.0:
             self._notified_at = now
-            event.client.add_notification("Watch only", self._watch_only_text(), auto_close_seconds=4, color="red")
-        self.sync(force=True)
+            event.client.add_notification("Watch only", self._watch_only_text() + back, auto_close_seconds=6,
+                                          color="red")
 
     def _wire(self, handle, ctl: Control) -> None:
         """Attach the control's action behind the server-side operator check."""
@@ -254,7 +265,9 @@ class ClientControls:
             if event.client_id is None:
                 return  # our own value sync, not a browser
             if not self.viewer.access.is_operator(event.client_id):
-                self._refuse(event)
+                self._refuse(event, ctl, handle)
+                return
+            if ctl.on is None:
                 return
             try:
                 msg = ctl.on(self, None if ctl.kind == "button" else handle.value)
@@ -311,6 +324,17 @@ class ClientControls:
             self.agent.options = opts
         if s.agent_label in opts:
             self.agent.value = s.agent_label
+
+
+def _show(value: Any) -> str:
+    """A control's value for a notice: 0.25, 20,000, 'scene1'."""
+    if isinstance(value, bool):
+        return "on" if value else "off"
+    if isinstance(value, int):
+        return f"{value:,}"
+    if isinstance(value, float):
+        return f"{value:g}"
+    return f"'{value}'" if value != "" else "empty"
 
 
 class _Recorder:

@@ -137,6 +137,12 @@ def _banner(session: LabSession, viewer: LabViewer, runs_dir: Path, t_ready: flo
             lines += [f"  operator from another machine:               {urls['operator_remote']}"]
         lines += [f"  visitors (watch only):                       {urls['visitor']}",
                   f"  operator token: {viewer.access.token}  (or paste it into 'Operator token' in the page)"]
+        if viewer.access.login_served:
+            lines += ["  the operator URL signs a browser in (an HttpOnly cookie, good for 12 h or until the lab "
+                      "stops), then shows the plain address: the token stays off a projected screen"]
+        else:
+            lines += ["  the lab could not add its sign-in page (see the log): open the address above and paste "
+                      "the token"]
     else:
         lines += [f"  open {urls['operator']}  (local only: every browser on this machine is the operator; "
                   "use --host 0.0.0.0 for a classroom)"]

@@ -18,11 +18,11 @@ whoever can use it can run ``lunar-demo`` anyway. A page of another site, or a
 DNS-rebinding page that reaches 127.0.0.1 under its own name, only watches. With
 ``--host`` (a classroom: ``--host 0.0.0.0``) visitors watch; only a browser that
 presents the operator token printed at start may change settings, train or save. The
-printed operator URL carries the token in the ``websocket`` query parameter that
-viser's client honours (the server reads it from the websocket request); anyone may
-also type the token into the "Operator token" field, with a growing wait after wrong
-ones. Every control is made per browser, disabled for visitors, and every callback
-checks server-side which browser sent it — a crafted message from a visitor is refused
+printed operator URL (``/login?token=…``) trades the token for an HttpOnly cookie and
+redirects to ``/``, so the token leaves the address bar; anyone may also type the token
+into the "Operator token" field, with a growing wait after wrong ones. Every control is
+made per browser, disabled for visitors (a slider as a locked number box), and every
+callback checks server-side which browser sent it — a crafted message from a visitor is refused
 like a click, and a malformed one is skipped with one log line per browser per interval.
 
 Start-up (``lunar-demo serve``) is :mod:`app.serve`.
@@ -99,6 +99,7 @@ class LabViewer:
         self.port = self.server.get_port()
         self.adapter = ViserAdapter(self.server)  # the handshake of each browser; malformed messages skipped
         self.access = Access(token_required, token, host=host, port=self.port)
+        self.access.login_served = self.adapter.route_http(self.access.http)  # /login: the token for a cookie
         self.server.gui.configure_theme(control_width="large", dark_mode=True, show_share_button=False,
                                         brand_color=(230, 180, 40))
         self.scene = SceneView(self.server, max_vertices=max_vertices)
@@ -122,7 +123,12 @@ class LabViewer:
 
     # ------------------------------------------------------------------ urls
     def urls(self) -> dict[str, str]:
-        """The operator URL (with the token when one is needed) and the visitors' URL."""
+        """The operator URL (``/login?token=…`` when a token is needed) and the visitors' URL.
+
+        Opened, the operator URL sets the operator cookie and shows ``/``: the token leaves
+        the address bar. Without the /login route (viser's internals moved) it is the plain
+        page, and the operator pastes the token.
+        """
         host = self.host
         if host in ("0.0.0.0", "::", ""):
             local = "127.0.0.1"
@@ -130,10 +136,10 @@ class LabViewer:
         else:
             local = lan = host
         out = {"visitor": f"http://{lan}:{self.port}/"}
-        out["operator"] = operator_url(local, self.port, self.access.token) if self.access.required \
-            else f"http://{local}:{self.port}/"
+        login = self.access.required and self.access.login_served
+        out["operator"] = operator_url(local, self.port, self.access.token) if login else f"http://{local}:{self.port}/"
         if self.access.required and lan != local:
-            out["operator_remote"] = operator_url(lan, self.port, self.access.token)
+            out["operator_remote"] = operator_url(lan, self.port, self.access.token) if login else out["visitor"]
         return out
 
     # ------------------------------------------------------------------ clients

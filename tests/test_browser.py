@@ -229,7 +229,7 @@ def test_visitor_cannot_change_a_setting(visitor, operator, lab, artifacts):
     visitor.pause(1.5)
     assert visitor.page.get_by_role("option", name="scene3").count() == 0  # no list to pick from
     visitor.tab("Reward")
-    assert visitor.control(ALPHA).locator("[role=slider]").get_attribute("aria-disabled") == "true"
+    assert visitor.is_disabled(ALPHA)  # a locked number box: viser's slider has an unlockable one beside it
     box = visitor.field(ALPHA)
     try:  # whatever the page lets a visitor type, the server refuses it
         box.fill("1.5", timeout=3000)

@@ -7,13 +7,15 @@
   connection and the server go on);
 - 20 visitors leave the operator its updates; clients that never read do not make the
   server's memory grow;
-- the viser internals :class:`app.access.ViserAdapter` reads are where it expects them;
+- the viser internals :class:`app.access.ViserAdapter` reads (and its ``/login`` route
+  in front of viser's page server) are where it expects them;
 - ``lunar-demo soak`` runs and passes.
 """
 
 from __future__ import annotations
 
 import gc
+import http.client
 import os
 import shutil
 import signal
@@ -413,21 +415,36 @@ def test_the_viser_internals_the_adapter_reads_are_there(server):
     """Fails when a viser upgrade moves what app.access.ViserAdapter reads (pin viser, or update the adapter)."""
     from viser.infra import _infra
 
-    from lunar_demo.app.access import ViserAdapter, install_message_guard
+    from lunar_demo.app.access import Access, ViserAdapter, install_message_guard
 
     a = ViserAdapter(server)
     assert a.missing() == []
     install_message_guard()
     assert getattr(_infra._message_consumer, "_lunar_demo_guard", False)
+    # The HTTP route in front of viser's page server: /login trades the token for the cookie.
+    port = server.get_port()
+    access = Access(True, "abc", port=port)
+    assert a.route_http(access.http), "viser's websockets server (and its process_request) moved"
+    login = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
+    login.request("GET", "/login?token=abc")
+    r = login.getresponse()
+    assert r.status == 303 and r.getheader("Location") == "/", "the /login route does not answer"
+    cookie = r.getheader("Set-Cookie").split(";")[0]
+    page = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
+    page.request("GET", "/")
+    assert page.getresponse().status == 200  # viser still serves its page behind the route
     seen = []
     server.on_client_connect(lambda client: seen.append(client.client_id))
-    c = RawClient(f"ws://127.0.0.1:{server.get_port()}/?token=abc", origin=f"http://127.0.0.1:{server.get_port()}")
+    c = RawClient(f"ws://127.0.0.1:{port}/?token=abc", origin=f"http://127.0.0.1:{port}",
+                  additional_headers={"Cookie": cookie})
     try:
         wait_until(lambda: seen, timeout=10, what="the connection")
         hs = a.handshake(seen[0])
         assert hs is not None, "viser no longer keeps the websocket request on its connection"
-        assert hs.host == f"127.0.0.1:{server.get_port()}" and hs.origin == f"http://127.0.0.1:{server.get_port()}"
+        assert hs.host == f"127.0.0.1:{port}" and hs.origin == f"http://127.0.0.1:{port}"
         assert hs.token == "abc" and hs.remote == "127.0.0.1"
+        assert f"{access.cookie.name}={hs.cookie_value(access.cookie.name)}" == cookie
+        assert access.cookie_ok(hs)[0]
         assert isinstance(a.backlog(seen[0]), int)
         assert a.drop(seen[0], "test")
         wait_until(lambda: a.handshake(seen[0]) is None, timeout=10, what="the drop")

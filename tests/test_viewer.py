@@ -311,12 +311,11 @@ def test_visitor_cannot_change_a_setting_operator_can(guarded_viewer, session):
     operator.close()
 
 
-def test_operator_url_carries_the_token(guarded_viewer):
+def test_operator_url_is_a_sign_in_link(guarded_viewer):
     from urllib.parse import parse_qs, urlsplit
 
-    url = guarded_viewer.urls()["operator"]
-    ws = parse_qs(urlsplit(url).query)["websocket"][0]
-    assert parse_qs(urlsplit(ws).query)["token"] == ["sesame"]
+    url = urlsplit(guarded_viewer.urls()["operator"])
+    assert url.path == "/login" and parse_qs(url.query)["token"] == ["sesame"]
     assert guarded_viewer.urls()["visitor"].endswith(f":{guarded_viewer.port}/")
 
 
