@@ -33,8 +33,11 @@ TELEOP_ACTIONS = {"forward": 2, "left": 0, "gentle left": 1, "gentle right": 3, 
 TELEOP_STEPS = 5  # control steps (1 s of rover time) each teleop command drives
 #: The lab starts with a shipped agent only if its evaluation on the stage reached this.
 INITIAL_AGENT_MIN_SUCCESS = 0.9
-#: Where a policy of an algorithm is looked for, newest first within each (compare).
-_POLICY_SOURCES = ("trained: ", "saved: ", "shipped: ", "training: ")
+#: Where a policy of an algorithm is looked for after the driving agent (compare): the
+#: shipped agents first (made for the stage, then any), so a run trained here joins a
+#: comparison only when the operator drives it (nothing changes silently); newest first
+#: within each source.
+_POLICY_SOURCES = ("shipped: ", "saved: ", "trained: ", "training: ")
 
 
 class TeleopAgent:
@@ -104,7 +107,10 @@ class AgentCatalog:
         self.bulletin = bulletin
         self.deliver = deliver
         self.trainer: Any = None  # set by the jobs once training starts
-        self.drive_live = True  # a training run's live policy drives as it trains
+        # A training run's live policy drives as it trains only when the operator asks
+        # (the Train tab's checkbox): the lesson keeps its agent otherwise.
+        self.drive_live = False
+        self.previous: Optional[str] = None  # the agent before the last 'Switch the rover to' (the way back)
         self._cat: dict[str, tuple[str, Any]] = {}
         self._cli: dict[str, tuple[str, Any]] = {}
         self._live: Optional[tuple[str, Path, float]] = None  # the live policy driving: (label, folder, mtime)
@@ -121,6 +127,9 @@ class AgentCatalog:
                              ("saved: ", self.runs_dir / "agents")):
             for name, folder in list_agents(root).items():
                 cat[prefix + name] = ("folder", folder)
+        from .sweep_lab import trial_agents
+
+        cat.update(trial_agents(self.runs_dir))  # sweep trials: "sweep: STUDY #N" (app/sweep_lab.py)
         tr = self.trainer
         if tr is not None and tr.status.active and (tr.run_folder() / "live" / "agent.json").is_file():
             cat[f"training: {tr.status.run} (live)"] = ("live", tr.run_folder() / "live")
@@ -178,18 +187,33 @@ class AgentCatalog:
                      and eval_success(self.folder(k), stage) >= INITIAL_AGENT_MIN_SUCCESS]
         return max(made_here, key=score) if made_here else ASTAR
 
-    def pick_policy(self, algo: str, current: str) -> tuple[Optional[str], Optional[Path]]:
-        """The most recent agent of this algorithm: the one driving, trained here, saved here, shipped."""
+    def pick_policy(self, algo: str, current: str, stage: Optional[str] = None) -> tuple[Optional[str], Optional[Path]]:
+        """The agent of this algorithm to compare: the one driving, else a shipped one (made
+        for ``stage`` first), saved here, trained here, live (newest first within each)."""
         self.refresh()
         kind, folder = self.entry(current)
         if kind in ("folder", "live") and agent_info(folder).get("algo") == algo:
             return current, Path(folder)
+        stage = (stage or "").removesuffix("-small")  # a small variant's agents are the stage's
         for prefix in _POLICY_SOURCES:
             cands = [(k, v[1]) for k, v in self._cat.items()
                      if k.startswith(prefix) and agent_info(v[1]).get("algo") == algo]
             if cands:
-                return max(cands, key=lambda kv: mtime(kv[1]))
+                return max(cands, key=lambda kv: (stage in self.trained_for(kv[0]), mtime(kv[1])))
         return None, None
+
+    def trained_for(self, label: str) -> list[str]:
+        """The stages the agent of a label was trained on ([] for built-ins and unknown)."""
+        kind, folder = self.entry(label)
+        if kind not in ("folder", "live"):
+            return []
+        info = agent_info(folder)
+        return [s for s in (info.get("stages") or [info.get("stage")]) if s]
+
+    def stage_agent(self, stage: str) -> Optional[str]:
+        """The shipped agent made for ``stage`` that the lab would start with there (None: none ships)."""
+        label = self._auto(stage)
+        return None if label == ASTAR else label
 
     # ------------------------------------------------------------------ loading
     def build(self, label: str, seed: int = 0):
@@ -260,7 +284,8 @@ class AgentCatalog:
                 self.bulletin.say(f"the rover now drives the latest policy of {tr.status.run} (reloaded as it trains)")
 
     def training_finished(self, run: str) -> None:
-        """A run ended: if its live policy was driving, its final policy takes over."""
+        """A run ended: if the operator had its live policy driving, its final policy takes
+        over; otherwise the rover keeps its agent and the message says how to switch."""
         self.refresh()
         final = f"trained: {run}"
         with self._lock:
@@ -269,6 +294,9 @@ class AgentCatalog:
                     self.request(final)
                     self.bulletin.say(f"the rover now drives the final policy {final}")
                 self._live = None
+            elif final in self._cat:
+                self.bulletin.say(f"{final} is ready; the rover keeps its agent. To drive it: Train tab, "
+                                  "'Switch the rover to' → trained agent (and → previous agent to come back)")
 
     def close(self) -> None:
         self._loader.shutdown(wait=False, cancel_futures=True)

@@ -141,6 +141,15 @@ TABS: dict[str, tuple[Union[str, Control], ...]] = {
           shown=lambda c: c.session.drive_live),
         C("train", "button", "Train", on=_train, color="green"),
         C("stop", "button", "Stop", on=lambda c, v: c.session.stop_training(), color="red"),
+        C("drive", "buttons", "Switch the rover to", "Training never changes the driving agent by itself: pick the "
+          "newest trained agent, go back to the one before, or drive the agent shipped for this stage",
+          options=("trained agent", "previous agent", "stage's shipped agent"), on=lambda c, v: c.session.drive_choice(v)),
+        C("ft_minutes", "number", "Fine-tune minutes", "How long to train the driving agent on (the budget is "
+          "minutes × the measured training rate; the card above states the ETA)", lo=0.01, hi=120, step=0.01,
+          initial=lambda c: 2.0),
+        C("fine_tune", "button", "Fine-tune the current agent", "Train the driving agent on for these minutes on "
+          "this stage under the pending reward settings, as a new agent; then a before/after card on fixed seeds",
+          on=lambda c, v: c.session.fine_tune(float(c.ft_minutes.value), n_envs=int(c.n_envs.value)), color="grape"),
         C("save_name", "text", "Save as", "A name (letters, digits, - and _); saved under the runs folder",
           initial=lambda c: ""),
         C("save", "button", "Save trained agent", on=lambda c, v: c.session.save_agent(c.save_name.value)),

@@ -4,7 +4,9 @@
   on a job thread, in its own env (the playback captures the task for it);
 - :meth:`Jobs.save_agent` copies a trained policy into ``<runs>/agents/<name>``;
 - :meth:`Jobs.train` trains beside the server in a child process
-  (:class:`app.trainer.TrainingManager`), from scratch or on from the lab's settings.
+  (:class:`app.trainer.TrainingManager`), from scratch or on from the lab's settings;
+- :meth:`Jobs.fine_tune` trains the driving agent on for N minutes (``--init``) and then
+  evaluates parent and child on the same seeds (:mod:`app.finetune`).
 """
 
 from __future__ import annotations
@@ -42,6 +44,7 @@ class Jobs:
         self.bulletin = bulletin
         self.compare_result: Optional[dict[str, Any]] = None
         self.compare_state = "idle"
+        self.finetune = None  # the last fine-tune (app.finetune.FineTune), or None
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="lab-jobs")
         self.trainer = None
         if trainer is not None:
@@ -75,6 +78,12 @@ class Jobs:
         if status.state not in ("done", "stopped", "error"):
             return
         self.catalog.refresh()
+        ft = self.finetune
+        if ft is not None and ft.run == status.run and ft.state == "training":
+            if status.state == "error":
+                ft.state, ft.error = "error", status.error
+            else:
+                self._pool.submit(self._evaluate_finetune, ft)
         if status.state == "error":
             self.bulletin.say(f"training {status.run} crashed: {status.error} (the lab keeps running; see the log)",
                               "error")
@@ -85,6 +94,8 @@ class Jobs:
     def train(self, algo: str, preset: str, timesteps: int, stages: list[str], note: str, small: bool,
               overrides: dict[str, Any], seed: int, n_envs: Optional[int] = None) -> str:
         """Start training beside the server (a child process, kinematic mode); returns the message."""
+        from .finetune import eta
+
         tr = self.ensure_trainer()
         try:
             run = tr.start(algo, preset, int(timesteps), stages, mode="kinematic", small=small,
@@ -92,7 +103,68 @@ class Jobs:
         except ValueError as exc:
             return self.bulletin.say(str(exc), "warn")
         return self.bulletin.say(f"training {run}: {algo} ({preset}) for {int(timesteps):,} steps on "
-                                 f"{', '.join(stages)}, kinematic mode, in a separate process{note}")
+                                 f"{', '.join(stages)}, kinematic mode, in a separate process{note}; ETA "
+                                 f"{eta(int(timesteps), *tr.measured_rate())}; the rover keeps its agent")
+
+    def fine_tune(self, label: str, minutes: float, stage: str, small: bool, overrides: dict[str, Any], cfg,
+                  heightmap, seed: int, n_envs: Optional[int] = None) -> str:
+        """Train the agent of ``label`` on for ``minutes`` on ``stage`` under ``overrides``
+        (``train --init``), as a new agent; then the before/after card on ``cfg``."""
+        from . import finetune as ft
+
+        say = self.bulletin.say
+        why = ft.check_minutes(minutes)
+        if why:
+            return say(why, "warn")
+        kind, folder = self.catalog.entry(label)
+        if kind not in ("folder", "live"):
+            return say(f"fine-tune needs a trained policy driving ({label} is not one): pick a PPO or DQN agent "
+                       "in the Run tab first", "warn")
+        from .catalog import agent_info
+
+        info = agent_info(folder)
+        tr = self.ensure_trainer()
+        rate, source = tr.measured_rate()
+        # Whole rollouts of the parent's recipe (SB3 never stops inside one), so the ETA is the run's.
+        steps = ft.whole_rollouts(ft.budget(float(minutes), rate), info, n_envs)
+        name = ft.run_name(self.runs_dir, Path(folder).name if kind == "folder" else "live", cfg.reward.alpha_s)
+        try:
+            run = tr.start(info.get("algo", "ppo"), info.get("preset_name") or "fast", steps, [stage],
+                           mode="kinematic", small=small, overrides=overrides, seed=seed, n_envs=n_envs,
+                           network=info.get("network"), init=str(folder), parent=label, name=name)
+        except ValueError as exc:
+            return say(str(exc), "warn")
+        eta_text = ft.eta(steps, rate, source)
+        self.finetune = ft.FineTune(run, label, Path(folder), tr.run_folder(run), cfg, heightmap, steps, eta_text,
+                                    stage)
+        self.bulletin.versions.training += 1
+        return say(f"fine-tuning {label} as '{run}' on {stage} for {float(minutes):g} min: ETA {eta_text}; then "
+                   f"both drive seeds {', '.join(map(str, ft.EVAL_SEEDS))} for the before/after card")
+
+    def _evaluate_finetune(self, ft) -> None:
+        if not (ft.child_folder / "agent.json").is_file():
+            ft.state, ft.error = "error", f"{ft.run} saved no agent"
+        else:
+            self.bulletin.say(f"fine-tune {ft.run}: parent and fine-tuned agent drive the same seeds…")
+            ft.evaluate()
+            if ft.state == "done":
+                self.bulletin.say(f"fine-tune {ft.run}: the before/after card is ready (Train tab)")
+            else:
+                self.bulletin.say(f"fine-tune {ft.run}: the evaluation failed: {ft.error}", "error")
+        self.bulletin.versions.training += 1
+
+    def latest_trained(self, refresh: bool = True) -> Optional[str]:
+        """The label of this server's newest trained agent: the last finished run, else the running run's live policy."""
+        tr = self.trainer
+        if tr is None:
+            return None
+        if refresh:
+            self.catalog.refresh()
+        for run in reversed(tr.finished_runs):
+            if f"trained: {run}" in self.catalog:
+                return f"trained: {run}"
+        live = f"training: {tr.status.run} (live)"
+        return live if tr.status.active and live in self.catalog else None
 
     def stop_training(self) -> str:
         if self.trainer is None:
@@ -193,7 +265,7 @@ class Jobs:
         """(label, agent) to compare for ``key``, or why there is none."""
         if key == "astar":
             return ASTAR, self.catalog.build(ASTAR)
-        label, folder = self.catalog.pick_policy(key, current)
+        label, folder = self.catalog.pick_policy(key, current, env.cfg.name)
         if folder is None:
             return f"no {key.upper()} agent yet: train one (Train tab, algorithm {key})"
         from lunar_demo.agents.store import load_policy

@@ -111,10 +111,3 @@ class RescoreView:
                     h.points = seg
                     h.visible = True
 
-
-def publish(viewer, frame) -> None:
-    """The viewer's hook (its publisher, at the gui rate): make the view on first use, then update it."""
-    view = viewer.__dict__.get("rescore_view")
-    if view is None:
-        view = viewer.rescore_view = RescoreView(viewer.server, viewer.panels.tabs["Reward"], viewer.session)
-    view.update(frame)

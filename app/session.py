@@ -344,3 +344,48 @@ class LabSession:
     def set_rescore_paths(self, on: bool) -> str:
         self.rescore_paths_shown = bool(on)
         return "re-scored paths drawn" if on else "re-scored paths hidden"
+
+    # ================================================================ no silent switch, fine-tune (app/finetune.py)
+    def drive_choice(self, choice: str) -> str:
+        """The Train tab's 'Switch the rover to': the trained agent, the previous one, the stage's shipped one."""
+        if choice == "trained agent":
+            label = self.jobs.latest_trained()
+            if label is None:
+                return self.say("nothing trained here yet: Train or Fine-tune first", "warn")
+        elif choice == "previous agent":
+            label = self.catalog.previous
+            if label is None:
+                return self.say("no previous agent: the rover has driven only this one", "warn")
+        elif choice == "stage's shipped agent":
+            label = self.catalog.stage_agent("scene3" if self.stage == DEM_STAGE else self.stage)
+            if label is None:
+                return self.say(f"no shipped agent is made for {self.stage_label()}; A* (planner) drives any stage",
+                                "warn")
+        else:
+            return self.say(f"unknown choice {choice!r}", "warn")
+        if label == self.agent_label:
+            return self.say(f"the rover already drives {label}")
+        was = self.agent_label
+        self.catalog.previous = was
+        self.catalog.request(label, self.seed)
+        return self.say(f"the rover drives {label} from its next step (was {was}; 'previous agent' brings it back)")
+
+    def agent_stage_note(self) -> str:
+        """'' when the driving agent suits the stage in view; else what it was trained on and the stage's agent."""
+        stage = "scene3" if self.stage == DEM_STAGE else self.stage
+        made = self.catalog.trained_for(self.agent_label)
+        if not made or stage in made:
+            return ""
+        own = self.catalog.stage_agent(stage)
+        offer = (f"{own} was made for it (Train tab: 'Switch the rover to' → stage's shipped agent)" if own
+                 else "no shipped agent is made for it; A* (planner) drives any stage")
+        return f"{self.agent_label} was trained on {', '.join(made)}, not on {self.stage_label()}: {offer}"
+
+    def fine_tune(self, minutes: float, n_envs: Optional[int] = None) -> str:
+        """Train the driving agent on for ``minutes`` on this stage under the pending settings (a new agent)."""
+        stage = "scene3" if self.stage == DEM_STAGE else self.stage
+        cfg = self.settings_model.pending if self.stage != DEM_STAGE else validate(merge_overrides(
+            dataclasses.replace(self._stage_config("scene3"), mode=self.settings_model.pending.mode),
+            self.user_overrides()))
+        return self.jobs.fine_tune(self.agent_label, minutes, stage, self.small, self.user_overrides(), cfg, None,
+                                   self.seed, n_envs)

@@ -42,8 +42,15 @@ from lunar_env.settings import get as _setting
 #: the page's control (64).
 MAX_TIMESTEPS = int(_setting("train.timesteps").hi)
 MIN_TIMESTEPS = int(_setting("train.timesteps").step)
+#: Training steps/s an ETA assumes before this lab has measured any: ``lunar-demo
+#: serve-bench`` on scene2 measured 80 PPO steps/s (fast preset, kinematic) beside a
+#: serving lab on 2 cores (README, "The browser lab"); a busy machine does 10-20.
+BENCH_STEPS_PER_S = 80.0
+RATE_FILE = "lab-train-rate.json"  # the last run's measured steps/s, kept in the runs folder
 #: A run name under runs_dir (what resume accepts: no paths).
 _RUN_NAME = re.compile(r"^train-[0-9]+-(ppo|dqn)$")
+#: A run name the lab chooses itself (a fine-tune: ``<agent>-ft-alpha0.5-<n>``).
+_FREE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,79}$")
 
 
 def _put(queue, msg: dict[str, Any]) -> None:
@@ -66,6 +73,9 @@ def train_worker(spec_fields: dict[str, Any], queue, stop_event) -> None:
 
         fields = dict(spec_fields)
         resume = bool(fields.pop("resume", False))
+        if fields.pop("inherit_preset", False) and fields.get("init"):
+            fields["hyper"] = {**inherited_hyper(fields["algo"], fields["preset"], fields["init"]),
+                               **dict(fields.get("hyper") or {})}
         spec = TrainSpec(**fields)
         last = [0.0]
 
@@ -88,6 +98,18 @@ def train_worker(spec_fields: dict[str, Any], queue, stop_event) -> None:
             "message": f"{type(exc).__name__}: {exc}",
             "traceback": traceback.format_exc(),
         })
+
+
+def inherited_hyper(algo: str, preset_name: str, init: str) -> dict[str, Any]:
+    """The ``--init`` agent's own preset fields that this preset has (its learning rates,
+    network, heading gain…), so a fine-tune continues the recipe its parent was trained
+    with; the env count stays the run's. Runs in the child (the presets import torch)."""
+    from lunar_demo.agents.algos import PRESETS
+    from lunar_demo.agents.store import read_agent_info
+
+    valid = {f.name for f in dataclasses.fields(PRESETS[algo][preset_name])}
+    parent = read_agent_info(Path(init)).get("preset", {})
+    return {k: v for k, v in parent.items() if k in valid and k != "n_envs"}
 
 
 def _plain(v: Any) -> Any:
@@ -116,6 +138,9 @@ class TrainingStatus:
     message: str = ""  # last event or error, one line
     error: str = ""  # the error string of a crash ("" when none)
     started_at: float = 0.0
+    overrides: dict[str, Any] = dataclasses.field(default_factory=dict)  # env settings the run trains with
+    small: bool = False  # the stages' small variants
+    parent: str = ""  # fine-tune: the label of the agent it starts from ("" = from scratch)
     #: (seconds since start, timesteps, success rate, loss) of each report, for the progress plot.
     history: list[tuple[float, int, float, Optional[float]]] = dataclasses.field(default_factory=list)
 
@@ -157,6 +182,7 @@ class TrainingManager:
         self._watcher: Optional[threading.Thread] = None
         self._count = 0
         self.finished_runs: list[str] = []  # run names whose final agent.json exists
+        self.last_rate: Optional[tuple[float, str]] = self._read_rate()  # (steps/s, which run measured it)
 
     # ----------------------------------------------------------------- control
     def start(
@@ -171,8 +197,16 @@ class TrainingManager:
         seed: int = 0,
         n_envs: Optional[int] = None,
         network: Optional[str] = None,
+        init: str = "",
+        parent: str = "",
+        name: str = "",
     ) -> str:
-        """Start a run; returns its folder name. Raises ValueError if one is running or input is bad."""
+        """Start a run; returns its folder name. Raises ValueError if one is running or input is bad.
+
+        ``init`` (a saved agent's folder) fine-tunes that agent with its own preset fields
+        (:func:`inherited_hyper`); ``parent`` is its label, ``name`` the run folder's name
+        (default ``train-<n>-<algo>``; one already there gets ``-2``, ``-3``… appended).
+        """
         if algo not in ("ppo", "dqn"):
             raise ValueError(f"unknown algorithm {algo!r}; use ppo or dqn")
         if preset not in ("fast", "paper"):
@@ -183,20 +217,29 @@ class TrainingManager:
         timesteps = int(timesteps)
         if not MIN_TIMESTEPS <= timesteps <= MAX_TIMESTEPS:
             raise ValueError(f"timesteps must be between {MIN_TIMESTEPS} and {MAX_TIMESTEPS:,}, got {timesteps:,}")
-        return self._launch(dict(
-            algo=algo, preset=preset, timesteps=timesteps, stages=list(stages), mode=mode, small=small,
-            overrides=dict(overrides or {}), seed=int(seed), n_envs=n_envs, network=network,
-        ))
+        if name and not _FREE_NAME.match(name):
+            raise ValueError(f"run name {name!r}: use 1-80 letters, digits, '.', '-' or '_'")
+        fields = dict(algo=algo, preset=preset, timesteps=timesteps, stages=list(stages), mode=mode, small=small,
+                      overrides=dict(overrides or {}), seed=int(seed), n_envs=n_envs, network=network)
+        if init:
+            fields.update(init=str(init), inherit_preset=True)
+        return self._launch(fields, name=name, parent=parent)
 
-    def _launch(self, fields: dict[str, Any]) -> str:
+    def _launch(self, fields: dict[str, Any], name: str = "", parent: str = "") -> str:
         with self._lock:
             if self.status.active:
                 raise ValueError(f"training run {self.status.run} is still {self.status.state}; stop it first")
-            self._count += 1
-            run = f"train-{self._count}-{fields['algo']}"
-            while (self.runs_dir / run).exists():
+            if name:
+                run, k = name, 1
+                while (self.runs_dir / run).exists():
+                    k += 1
+                    run = f"{name}-{k}"
+            else:
                 self._count += 1
                 run = f"train-{self._count}-{fields['algo']}"
+                while (self.runs_dir / run).exists():
+                    self._count += 1
+                    run = f"train-{self._count}-{fields['algo']}"
             out = self.runs_dir / run
             total = fields["timesteps"]
             # Live snapshots often enough that the rover visibly improves, rarely enough
@@ -209,13 +252,14 @@ class TrainingManager:
                 + (" --small" if fields["small"] else "")
                 + (f" --n-envs {fields['n_envs']}" if fields.get("n_envs") else "")
                 + (f" --network {fields['network']}" if fields.get("network") else "")
+                + (f" --init {fields['init']}" if fields.get("init") else "")
                 + (f"  # started from lunar-demo serve, env overrides {fields['overrides']}" if fields["overrides"] else
                    "  # started from lunar-demo serve")
             )
             spec = dict(fields, out=str(out), snapshot_every=snapshot_every, command=command,
                         checkpoint_every=max(1000, total // 5))
-            self._start_process(run, spec, fields, command,
-                                f"starting {fields['algo']} ({fields['preset']}) for {total:,} steps on {stages}…")
+            what = f"fine-tuning {parent}" if parent else f"starting {fields['algo']} ({fields['preset']})"
+            self._start_process(run, spec, fields, command, f"{what} for {total:,} steps on {stages}…", parent)
         self._changed()
         return run
 
@@ -245,7 +289,7 @@ class TrainingManager:
         return run
 
     def _start_process(self, run: str, spec: dict[str, Any], fields: dict[str, Any], command: str,
-                       message: str) -> None:
+                       message: str, parent: str = "") -> None:
         """Start the child for ``spec`` and its watcher (the lock is held)."""
         total = fields["timesteps"]
         self._queue = self.ctx.Queue(maxsize=1000)
@@ -255,7 +299,8 @@ class TrainingManager:
         self.status = TrainingStatus(
             state="starting", run=run, algo=fields["algo"], preset=fields["preset"],
             stages=tuple(fields["stages"]), total=total, started_at=time.time(),
-            message=message,
+            message=message, overrides=dict(fields.get("overrides") or {}), small=bool(fields.get("small")),
+            parent=parent,
             # The curve starts at the origin: a run shorter than one progress report
             # would otherwise have a single point, and a single point draws no line.
             history=[(0.0, 0, 0.0, None)],
@@ -288,6 +333,37 @@ class TrainingManager:
             if proc.is_alive():
                 proc.terminate()
                 proc.join(2.0)
+
+    def measured_rate(self) -> tuple[float, str]:
+        """(training steps/s, where the figure comes from) for an ETA: the running run's
+        own rate once it reports one, else the last run's here, else serve-bench's figure."""
+        st = self.status
+        if st.active and st.fps > 0:
+            return st.fps, f"measured by {st.run} now"
+        if self.last_rate is not None:
+            return self.last_rate[0], f"measured by {self.last_rate[1]} on this server"
+        return BENCH_STEPS_PER_S, "serve-bench's figure beside a serving lab; no run measured here yet"
+
+    def _read_rate(self) -> Optional[tuple[float, str]]:
+        import json
+
+        try:
+            d = json.loads((self.runs_dir / RATE_FILE).read_text())
+            rate = float(d["steps_per_s"])
+            return (rate, str(d.get("run", "an earlier run"))) if rate > 0 else None
+        except (OSError, ValueError, KeyError, TypeError):
+            return None
+
+    def _keep_rate(self, rate: float, run: str) -> None:
+        import json
+
+        if not rate > 0:
+            return
+        self.last_rate = (float(rate), run)
+        try:
+            (self.runs_dir / RATE_FILE).write_text(json.dumps({"steps_per_s": float(rate), "run": run}) + "\n")
+        except OSError:
+            pass  # the ETA falls back to this session's memory
 
     def run_folder(self, run: Optional[str] = None) -> Path:
         return self.runs_dir / (run or self.status.run)
@@ -370,6 +446,7 @@ class TrainingManager:
                 st.total = int(s.get("total", st.total))  # the budget rounded to whole rollouts
                 st.history.append((time.time() - st.started_at, st.timesteps, st.success_rate, st.loss))
                 st.state = "stopped" if s.get("stopped") else "done"
+                self._keep_rate(float(s.get("fps") or st.fps or 0.0), st.run)
                 st.message = (f"{'stopped' if s.get('stopped') else 'finished'} after {st.timesteps:,} steps "
                               f"in {s.get('wall_s', 0):.0f} s; agent saved as '{st.run}'")
                 self.finished_runs.append(st.run)

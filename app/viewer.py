@@ -48,7 +48,7 @@ from lunar_env.geometry import wrap_angle
 
 from .access import Access, ViserAdapter, operator_url
 from .controls import ClientControls
-from . import rescore_view
+from . import whatif
 from .panels import Panels
 from .scene import SceneView
 from .session import LabSession
@@ -274,7 +274,7 @@ class LabViewer:
             p.update_training(s.trainer.status)
         if self._changed("messages", s.versions.messages):
             p.update_log(s.messages)
-        rescore_view.publish(self, f)  # the what-if table and paths (app/rescore_view.py)
+        whatif.publish(self, f)  # re-scoring table and paths, the Train card (app/whatif.py)
         if self._changed("paths", s.versions.paths):
             self.scene.set_astar(s.astar_path)
         if self._changed("compare", s.versions.compare):
