@@ -318,7 +318,8 @@ class Access:
         if ok:
             log.info("the operator signed in from %s (cookie set)", remote)
             return 303, [("Location", "/"), ("Set-Cookie", self.cookie.header(self.cookie.issue())), *plain], b""
-        log.warning("a wrong operator token on %s from %s: no cookie", LOGIN_PATH, remote)
+        if not waiting:  # one line per checked token: a guesser gets one per wait
+            log.warning("a wrong operator token on %s from %s: no cookie", LOGIN_PATH, remote)
         return (429 if waiting else 403), [("Content-Type", "text/html; charset=utf-8"), *plain], \
             _login_refused_page(msg)
 

@@ -126,7 +126,8 @@ def test_the_operator_url_leaves_no_token_on_screen_and_signs_in(operator, visit
 # --------------------------------------------------------------------------- the visitor
 LOCKED_JS = """(allowed) => {
     const rowLabel = (el) => {  // a viser row: a label and its control side by side in one Flex
-        for (let n = el.closest('.mantine-Flex-root'); n; n = n.parentElement && n.parentElement.closest('.mantine-Flex-root')) {
+        const up = (n) => n.parentElement && n.parentElement.closest('.mantine-Flex-root');
+        for (let n = el.closest('.mantine-Flex-root'); n; n = up(n)) {
             const l = n.querySelector('label');
             if (l) return l.innerText.trim();
         }
