@@ -50,9 +50,10 @@ def duration(seconds: float) -> str:
     return f"{s // 3600} h {(s % 3600) // 60:02d} min"
 
 
-def eta(steps: int, rate: float, source: str) -> str:
-    """"≈ 4 min 10 s (20,000 steps at 80 steps/s, <source>)"."""
-    return f"≈ {duration(steps / max(rate, 1e-9))} ({steps:,} steps at {rate:.0f} steps/s, {source})"
+def eta(steps: int, rate: float, source: str, startup_s: float = 0.0) -> str:
+    """"≈ 4 min 10 s (20,000 steps at 80 steps/s, <source>)", plus the start-up when given."""
+    start = f" + {duration(startup_s)} to start" if startup_s > 0 else ""
+    return f"≈ {duration(steps / max(rate, 1e-9) + startup_s)} ({steps:,} steps at {rate:.0f} steps/s, {source}{start})"
 
 
 def run_name(runs_dir: Path, parent: str, alpha_s: float) -> str:

@@ -104,7 +104,7 @@ class Jobs:
             return self.bulletin.say(str(exc), "warn")
         return self.bulletin.say(f"training {run}: {algo} ({preset}) for {int(timesteps):,} steps on "
                                  f"{', '.join(stages)}, kinematic mode, in a separate process{note}; ETA "
-                                 f"{eta(int(timesteps), *tr.measured_rate())}; the rover keeps its agent")
+                                 f"{eta(int(timesteps), *tr.measured_rate(), tr.startup_s)}; the rover keeps its agent")
 
     def fine_tune(self, label: str, minutes: float, stage: str, small: bool, overrides: dict[str, Any], cfg,
                   heightmap, seed: int, n_envs: Optional[int] = None) -> str:
@@ -134,7 +134,7 @@ class Jobs:
                            network=info.get("network"), init=str(folder), parent=label, name=name)
         except ValueError as exc:
             return say(str(exc), "warn")
-        eta_text = ft.eta(steps, rate, source)
+        eta_text = ft.eta(steps, rate, source, tr.startup_s)
         self.finetune = ft.FineTune(run, label, Path(folder), tr.run_folder(run), cfg, heightmap, steps, eta_text,
                                     stage)
         self.bulletin.versions.training += 1

@@ -51,9 +51,9 @@ log = logging.getLogger("lunar_demo.serve")
 EDGE_MARGIN_M = 0.5
 #: Candidate paths: key → (label, RGB colour in the 3D view).
 CANDIDATES: dict[str, tuple[str, tuple[int, int, int]]] = {
-    "agent": ("the agent's path", (40, 200, 255)),
-    "astar": ("A* (astar: shortest, ≤ θ_max)", (255, 225, 40)),
-    "astar-safe": ("A*-safe (15°, slope cost)", (90, 230, 120)),
+    "agent": ("agent's path", (40, 200, 255)),
+    "astar": ("A*", (255, 225, 40)),
+    "astar-safe": ("A*-safe", (90, 230, 120)),
     "straight": ("straight line", (255, 90, 200)),
 }
 

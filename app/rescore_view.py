@@ -45,9 +45,11 @@ def table_html(res: Optional[RescoreResult], state: str, pinned: bool) -> str:
         end = {"path end": "short of the goal", "attitude": "attitude limit (−10)", "goal": "goal (+10)"}.get(
             s.end, s.end)
         cells = (str(k), swatch.format(*colour) + " " + html.escape(label), f"<b>{_f(s.total)}</b>", _f(s.r_dis),
-                 _f(r.alpha_s * s.r_safe), _f(s.slip_mean, ".3f"), _f(s.beta_mean),
+                 _f(r.alpha_s * s.r_safe + 0.0), _f(s.slip_mean, ".3f"), _f(s.beta_mean),
                  f"{s.max_pitch_deg:.1f} / {s.max_roll_deg:.1f}", str(s.steps), end)
-        rows.append("<tr data-key='{}'>{}</tr>".format(s.key, "".join(f"<td>{c}</td>" for c in cells)))
+        # Full-precision terms ride along as data attributes (the browser tests predict rankings from them).
+        rows.append("<tr data-key='{}' data-rdis='{!r}' data-rsafe='{!r}'>{}</tr>".format(
+            s.key, s.r_dis, s.r_safe, "".join(f"<td>{c}</td>" for c in cells)))
     for key, why in res.missing.items():
         rows.append(f"<tr data-key='{key}'><td>—</td><td>{html.escape(CANDIDATES[key][0])}</td>"
                     f"<td colspan='8'>{html.escape(why[:160])}</td></tr>")
@@ -56,7 +58,8 @@ def table_html(res: Optional[RescoreResult], state: str, pinned: bool) -> str:
     caption = (f"<b>What-if: re-scoring</b> episode {t.episode} (seed {t.seed}{agent}) on {html.escape(t.stage)}, "
                f"{float(np.hypot(*(t.goal - t.start[:2]))):.1f} m start→goal{pin}<br>"
                f"<small>under the pending constants {constants_line(r)} · scored in {1e3 * res.score_s:.0f} ms · "
-               "each path resampled at 0.2 m (v_max·dt), pitch/roll from the wheels on the height map, Eq. 6 "
+               "A*: the shortest path avoiding only slopes past θ_max/φ_max; A*-safe: 15° limit and a slope cost. "
+               "Each path resampled at 0.2 m (v_max·dt), pitch/roll from the wheels on the height map, Eq. 6 "
                "slip, Eqs. 3–5 per step; collisions are not scored</small>")
     table = ("<table class='{}' style='font-size:0.8em;border-collapse:collapse'><thead><tr>{}</tr></thead>"
              "<tbody>{}</tbody></table>").format(TABLE_CLASS, "".join(f"<th>{h}</th>" for h in head), "".join(rows))

@@ -12,7 +12,9 @@ Chromium and reports:
   and then with a PPO run started from the page's Train button — targets ≥ 15
   updates/s and ≤ 1 MB/s while training;
 * ``rss_mb``: memory of the ``serve`` process (and with its training children) —
-  target ≤ 2 GiB on scene3.
+  target ≤ 2 GiB on scene3;
+* ``rescore``: from setting α_s (the Reward tab's number box) to the what-if table showing
+  the paths re-scored under it (``app/rescore.py``) — target ≤ 1 s.
 
 Chromium renders through SwiftShader on a machine without a GPU, which costs most of a
 core of its own, so its numbers are a pessimistic bound for a laptop whose browser draws
@@ -95,7 +97,8 @@ def run(stage: str = "scene2", dem: Optional[Path] = None, train: bool = True, s
         "client": "headless Chromium (SwiftShader WebGL)" if client == "chromium" else "websocket (no drawing)",
         "load_average_at_start": os.getloadavg()[0], "screenshots": [],
         "targets": {"first_view_s_max": 20.0 if stage == "scene3" or dem is not None or stage.startswith("test")
-                    else 10.0, "scene_updates_per_s_min": 15.0, "bytes_per_s_max": 1e6, "rss_mb_max_scene3": 2048.0},
+                    else 10.0, "scene_updates_per_s_min": 15.0, "bytes_per_s_max": 1e6, "rss_mb_max_scene3": 2048.0,
+                    "rescore_s_max": 1.0},
     }
     pw = browser = None
     if client == "chromium":
@@ -162,6 +165,33 @@ def _measure_idle(res, pid, seconds, wait, traffic, panel_text, log) -> None:
         f"{res['idle']['bytes_per_s'] / 1e3:.0f} kB/s")
 
 
+ALPHA_LABEL = "α_s (Eq. 3 safety weight)"
+RESCORE_VALUES = (0.35, 0.65, 0.95, 0.45, 0.75)  # α_s values set in turn (none a stage's own)
+
+
+def _measure_rescore(res, set_alpha: Callable[[float], None], shows: Callable[[str], bool],
+                     pause: Callable[[float], None], log) -> None:
+    """Seconds from setting α_s to the what-if table re-scored under it (a few moves; median and max)."""
+    t_end = time.monotonic() + 120
+    while not shows("What-if: re-scoring</b> episode"):  # the first ended episode's table
+        if time.monotonic() > t_end:
+            res["rescore"] = {"error": "no re-scoring table within 120 s"}
+            return
+        pause(0.2)
+    lat = []
+    for v in RESCORE_VALUES:
+        t = time.monotonic()
+        set_alpha(v)
+        while not shows(f"constants α_s = {v:.2f}"):
+            if time.monotonic() - t > 10.0:
+                break
+            pause(0.02)
+        lat.append(time.monotonic() - t)
+    lat.sort()
+    res["rescore"] = {"median_s": lat[len(lat) // 2], "max_s": lat[-1], "moves": len(lat)}
+    log(f"serve-bench: re-scoring {res['rescore']['median_s']:.2f} s after a slider move (max {lat[-1]:.2f} s)")
+
+
 def _measure_chromium(res, browser, url, t0, pid, train, seconds, shots, log) -> None:
     from .browser import LabPage, canvas_report
 
@@ -182,6 +212,9 @@ def _measure_chromium(res, browser, url, t0, pid, train, seconds, shots, log) ->
     res["screenshots"].append(page.screenshot(str(shots / "first_view.png")))
     log(f"serve-bench: first view after {res['first_view_s']:.1f} s")
     _measure_idle(res, pid, seconds, page.pause, page.traffic, page.panel_text, log)
+    page.tab("Reward")
+    _measure_rescore(res, lambda v: page.set_number(ALPHA_LABEL, v),
+                     lambda text: text.replace("</b>", "") in page.panel_text(), page.pause, log)
     if not train:
         return
     page.tab("Train")
@@ -217,6 +250,7 @@ def _measure_websocket(res, url, t0, pid, train, seconds, log) -> None:
     res["first_view_s"] = None  # nothing is drawn: see scene_delivered_s
     log(f"serve-bench: scene delivered after {res['scene_delivered_s']:.1f} s")
     _measure_idle(res, pid, seconds, time.sleep, c.traffic, lambda: c.text_of("lunar-demo lab"), log)
+    _measure_rescore(res, lambda v: c.set(ALPHA_LABEL, v), lambda text: bool(c.text_of(text)), time.sleep, log)
     if not train:
         c.close()
         return
@@ -264,6 +298,12 @@ def format_report(res: dict[str, Any]) -> str:
                 extra += f", playback {r['playback_steps_per_s']:.0f} steps/s"
             lines.append(f"  {key:<9} scene updates {r['scene_updates_per_s']:.1f}/s, websocket "
                          f"{r['bytes_per_s'] / 1e3:.0f} kB/s per client{extra}")
+    rs = res.get("rescore") or {}
+    if "median_s" in rs:
+        lines.append(f"  re-scoring             {rs['median_s']:.2f} s after a slider move (median of {rs['moves']}, "
+                     f"max {rs['max_s']:.2f} s; target ≤ {res['targets']['rescore_s_max']:g} s)")
+    elif rs:
+        lines.append(f"  re-scoring             {rs['error']}")
     lines.append(f"  memory idle            serve {res['rss_mb_idle']['serve_mb']:.0f} MB "
                  f"(with children {res['rss_mb_idle']['with_children_mb']:.0f} MB)")
     if "rss_mb_training_peak" in res:

@@ -26,6 +26,11 @@ def _shown(v: Any) -> str:
     return f"{v:g}" if isinstance(v, float) else str(v)
 
 
+def _md(text: str) -> str:
+    """Agent labels as markdown shows them ("A* (planner)" has no emphasis)."""
+    return str(text).replace("*", "\\*")
+
+
 def settings_text(session) -> str:
     """The stage(s) a run trains on and the reward settings that differ from the stage's values."""
     from .session import DEM_STAGE
@@ -47,13 +52,15 @@ def settings_text(session) -> str:
 def rate_text(trainer) -> str:
     """How long budgets take at the rate an ETA uses."""
     if trainer is None:
-        from .trainer import BENCH_STEPS_PER_S
+        from .trainer import BENCH_STEPS_PER_S, STARTUP_S
 
         rate, source = BENCH_STEPS_PER_S, "serve-bench's figure beside a serving lab; no run measured here yet"
+        startup = STARTUP_S
     else:
-        rate, source = trainer.measured_rate()
-    times = ", ".join(f"{n:,} steps ≈ {duration(n / rate)}" for n in _BUDGETS)
-    return f"**ETA** at {rate:.0f} steps/s ({source}): {times}; 1 min of fine-tuning ≈ {round(60 * rate):,} steps."
+        (rate, source), startup = trainer.measured_rate(), trainer.startup_s
+    times = ", ".join(f"{n:,} steps ≈ {duration(n / rate + startup)}" for n in _BUDGETS)
+    return (f"**ETA** at {rate:.0f} steps/s ({source}), plus {duration(startup)} to start a run: {times}; "
+            f"1 min of fine-tuning ≈ {round(60 * rate):,} steps.")
 
 
 def running_text(st) -> str:
@@ -70,17 +77,18 @@ def agent_text(session) -> str:
     """Which agent drives, whether it suits the stage, and which trained agent waits to be picked."""
     s = session
     made = s.catalog.trained_for(s.agent_label)
-    lines = [f"**The rover drives {s.agent_label}**" + (f" (trained on {', '.join(made)})" if made else "")
+    lines = [f"**The rover drives {_md(s.agent_label)}**" + (f" (trained on {', '.join(made)})" if made else "")
              + " — it keeps this agent until the operator switches ('Switch the rover to' below, or Run → Agent)."]
     note = s.agent_stage_note()
     if note:
-        lines.append(f"⚠ {note}")
+        lines.append(f"⚠ {_md(note)}")
     ready = s.jobs.latest_trained(refresh=False)
+    prev = _md(s.catalog.previous or "")
     if ready is not None and ready != s.agent_label:
-        lines.append(f"{ready} is ready and not driving: 'Switch the rover to' → trained agent"
-                     + (f"; → previous agent goes back to {s.catalog.previous}" if s.catalog.previous else ""))
-    elif s.catalog.previous and s.catalog.previous != s.agent_label:
-        lines.append(f"'Switch the rover to' → previous agent goes back to {s.catalog.previous}")
+        lines.append(f"{_md(ready)} is ready and not driving: 'Switch the rover to' → trained agent"
+                     + (f"; → previous agent goes back to {prev}" if prev else ""))
+    elif prev and s.catalog.previous != s.agent_label:
+        lines.append(f"'Switch the rover to' → previous agent goes back to {prev}")
     return "  \n".join(lines)
 
 
@@ -93,7 +101,7 @@ def finetune_text(ft) -> str:
     if ft is None:
         return ("**Fine-tune** the driving agent for N minutes under these settings: it trains on as a new agent "
                 f"(`<agent>-ft-alpha<α_s>-<n>`), then both drive seeds {', '.join(map(str, EVAL_SEEDS))} here.")
-    head = f"**Fine-tune {ft.run}** from {ft.parent} on {ft.stage}, {ft.steps:,} steps (ETA {ft.eta_text})"
+    head = f"**Fine-tune {ft.run}** from {_md(ft.parent)} on {ft.stage}, {ft.steps:,} steps (ETA {ft.eta_text})"
     if ft.state == "training":
         return f"{head}: training…"
     if ft.state == "evaluating":
@@ -107,7 +115,7 @@ def finetune_text(ft) -> str:
         a = r[key]
         slip = a["slip_rate_measured"] if measured else a["slip_rate_model"]
         beta = a["slip_angle_measured_deg"] if measured else a["slip_angle_model_deg"]
-        rows.append(f"| {name.replace('*', chr(92) + '*')} | {round(a['success_rate'] * a['episodes'])}/"
+        rows.append(f"| {_md(name)} | {round(a['success_rate'] * a['episodes'])}/"
                     f"{a['episodes']} | {_cell(a['return_mean'], '.2f')} | {_cell(slip, '.4f')} | "
                     f"{_cell(beta, '.2f')} | {_cell(a['max_pitch_deg'], '.1f')} / {_cell(a['max_roll_deg'], '.1f')} |")
     src = "measured" if measured else "Eq. 6 model (kinematic mode measures none)"

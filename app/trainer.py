@@ -47,6 +47,10 @@ MIN_TIMESTEPS = int(_setting("train.timesteps").step)
 #: serving lab on 2 cores (README, "The browser lab"); a busy machine does 10-20.
 BENCH_STEPS_PER_S = 80.0
 RATE_FILE = "lab-train-rate.json"  # the last run's measured steps/s, kept in the runs folder
+#: Only runs at least this long measure the rate (a one-rollout fine-tune is mostly warm-up).
+RATE_MIN_STEPS = 2048
+#: Seconds from Train to the first step (spawn, imports, envs, model) an ETA adds before any run measured it.
+STARTUP_S = 30.0
 #: A run name under runs_dir (what resume accepts: no paths).
 _RUN_NAME = re.compile(r"^train-[0-9]+-(ppo|dqn)$")
 #: A run name the lab chooses itself (a fine-tune: ``<agent>-ft-alpha0.5-<n>``).
@@ -183,6 +187,7 @@ class TrainingManager:
         self._count = 0
         self.finished_runs: list[str] = []  # run names whose final agent.json exists
         self.last_rate: Optional[tuple[float, str]] = self._read_rate()  # (steps/s, which run measured it)
+        self.startup_s = STARTUP_S  # [s] the last run's start-up (Train to its first report), for ETAs
 
     # ----------------------------------------------------------------- control
     def start(
@@ -357,7 +362,7 @@ class TrainingManager:
     def _keep_rate(self, rate: float, run: str) -> None:
         import json
 
-        if not rate > 0:
+        if not rate > 0 or self.status.timesteps < RATE_MIN_STEPS:
             return
         self.last_rate = (float(rate), run)
         try:
@@ -425,6 +430,7 @@ class TrainingManager:
             if kind == "progress":
                 if st.state == "starting":
                     st.state = "running"
+                    self.startup_s = max(0.0, time.time() - st.started_at)
                 st.timesteps = int(msg.get("timesteps", st.timesteps))
                 st.total = int(msg.get("total", st.total))
                 st.episodes = int(msg.get("episodes", st.episodes))

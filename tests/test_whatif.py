@@ -112,6 +112,7 @@ def test_fine_tune_budget_and_eta_text():
     assert finetune.whole_rollouts(64, info, 1) == 256 and finetune.whole_rollouts(600, info, None) == 1024
     assert finetune.duration(95) == "1 min 35 s" and finetune.duration(4000) == "1 h 06 min"
     assert finetune.eta(20_000, 80.0, "x") == "≈ 4 min 10 s (20,000 steps at 80 steps/s, x)"
+    assert finetune.eta(800, 80.0, "x", 30.0) == "≈ 40 s (800 steps at 80 steps/s, x + 30 s to start)"
     assert finetune.check_minutes(0) and finetune.check_minutes("nan") and finetune.check_minutes(2.0) is None
 
 
@@ -119,9 +120,14 @@ def test_measured_rate_replaces_the_benchmark_figure_and_is_kept(tmp_path):
     tr = TrainingManager(tmp_path)
     rate, source = tr.measured_rate()
     assert rate == BENCH_STEPS_PER_S and "serve-bench" in source
+    tr.status.timesteps = 256  # one rollout: mostly warm-up, not a rate
+    tr._keep_rate(3.0, "ppo-ft-alpha1-1")
+    assert tr.measured_rate()[0] == BENCH_STEPS_PER_S
+    tr.status.timesteps = 4096
     tr._keep_rate(23.5, "train-1-ppo")
     assert TrainingManager(tmp_path).measured_rate() == (23.5, "measured by train-1-ppo on this server")
-    assert "20,000 steps ≈ 14 min 11 s" in train_card.rate_text(tr)
+    tr.startup_s = 40.0
+    assert "plus 40 s to start a run: 20,000 steps ≈ 14 min 51 s" in train_card.rate_text(tr)
 
 
 # --------------------------------------------------------------------------- the session: nothing switches silently
@@ -178,7 +184,7 @@ def test_a_finished_run_does_not_take_over_and_switching_is_reversible(lab):
     assert note.startswith("trained: train-1-ppo was trained on scene2, not on scene1 (small)")
     own = lab.catalog.stage_agent("scene1")
     assert (own in note) if own else ("A* (planner) drives any stage" in note)
-    assert "⚠ " + note in train_card.agent_text(lab)
+    assert "⚠ " + note.replace("*", "\\*") in train_card.agent_text(lab)
     lab.drive_choice("previous agent")
     _drain(lab, "A* (planner)")
     assert lab.agent_stage_note() == ""  # a planner suits every stage

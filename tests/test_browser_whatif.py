@@ -1,0 +1,158 @@
+"""The what-if tools in a real headless browser: re-scoring and the quick fine-tune.
+
+One ``lunar-demo serve`` (small hazards stage, A* driving, a classroom lab with a token)
+and one Chromium for the module, as tests/test_browser.py: the Reward tab's table ranks
+the candidate paths and reorders them when α_s moves (the new order predicted from the
+terms the table shows, r_dis + α_s·r_safe); the Train tab fine-tunes the driving agent at
+the trainer's smallest budget into a new named agent and shows the before/after card,
+while the rover keeps its agent. A visitor sees both, with its controls locked.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from lunar_demo.app.browser import LabPage, launch, unavailable
+
+pytestmark = [
+    pytest.mark.browser,
+    pytest.mark.slow,
+    pytest.mark.skipif(unavailable() is not None, reason=f"no browser: {unavailable()}"),
+]
+
+ROOT = Path(__file__).resolve().parents[1]
+ALPHA = "α_s (Eq. 3 safety weight)"
+PIN = "Pin the re-scored task"
+ROWS_JS = """() => Array.from(document.querySelectorAll('table.lunar-rescore tbody tr[data-rdis]')).map(
+    tr => [tr.dataset.key, parseFloat(tr.dataset.rdis), parseFloat(tr.dataset.rsafe)])"""
+
+
+class Lab:
+    def __init__(self, proc, operator: str, visitor: str, runs: Path) -> None:
+        self.proc, self.operator, self.visitor, self.runs = proc, operator, visitor, runs
+
+
+@pytest.fixture(scope="module")
+def artifacts(tmp_path_factory):
+    folder = Path(os.environ.get("LUNAR_DEMO_ARTIFACTS") or tmp_path_factory.mktemp("browser-whatif"))
+    folder.mkdir(parents=True, exist_ok=True)
+    return folder
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory):
+    runs = tmp_path_factory.mktemp("whatif-serve-runs")
+    cmd = [sys.executable, "-m", "lunar_demo.app.cli", "serve", "--host", "127.0.0.1", "--port", "8771",
+           "--runs-dir", str(runs), "--agent", "astar", "--stage", "hazards", "--small"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=open(runs / "stderr.log", "w"), text=True,
+                            bufsize=1)
+    got: dict[str, str] = {}
+    t_end = time.monotonic() + 60
+    for line in proc.stdout:
+        if "operator (" in line:
+            got["operator"] = re.search(r"(http://\S+)", line).group(1)
+        elif "visitors" in line:
+            got["visitor"] = re.search(r"(http://\S+)", line).group(1)
+        if len(got) == 2 or time.monotonic() > t_end:
+            break
+    assert len(got) == 2, f"serve did not print its URLs; see {runs / 'stderr.log'}"
+    yield Lab(proc, got["operator"], got["visitor"], runs)
+    proc.send_signal(signal.SIGINT)
+    try:
+        assert proc.wait(120) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+
+@pytest.fixture(scope="module")
+def browser():
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        b = launch(pw)
+        yield b
+        b.close()
+
+
+@pytest.fixture(scope="module")
+def operator(browser, lab):
+    page = LabPage(browser, lab.operator, width=1400, height=1000)
+    page.wait_text("you may change settings", timeout=60)
+    page.dismiss_notifications()
+    return page
+
+
+def ranking(page: LabPage) -> list[tuple[str, float, float]]:
+    """The table's rows, best first: (path key, r_dis, r_safe)."""
+    return [tuple(r) for r in page.page.evaluate(ROWS_JS)]
+
+
+def predicted(rows, alpha: float) -> list[str]:
+    """The order r_dis + α·r_safe gives (a stable sort: exact ties keep their order, as on the server)."""
+    return [k for k, _, _ in sorted(rows, key=lambda r: -(r[1] + alpha * r[2]))]
+
+
+def reordering_alpha(rows, now: float) -> float:
+    """An α_s in the control's range [0, 5] whose order differs from the one at ``now``, with no
+    near-tie between unequal returns (the server sums per step, the prediction once: ~1e-12 apart)."""
+    order = predicted(rows, now)
+    for alpha in sorted((round(0.05 * k, 2) for k in range(101)), key=lambda a: -abs(a - now)):
+        totals = sorted((r[1] + alpha * r[2] for r in rows), reverse=True)
+        gaps = [a - b for a, b in zip(totals, totals[1:]) if a != b]
+        if predicted(rows, alpha) != order and min(gaps, default=1.0) > 1e-6:
+            return alpha
+    raise AssertionError(f"no α_s in [0, 5] reorders these paths: {rows}")
+
+
+def test_rescoring_reorders_paths_when_alpha_s_moves(operator, browser, lab, artifacts):
+    operator.tab("Reward")
+    operator.wait_for(lambda: len(ranking(operator)) >= 3, timeout=120, what="the re-scoring table")
+    operator.field(PIN).click(force=True)
+    operator.wait_text("pinned (new episodes are not taken)", timeout=30)
+    before = ranking(operator)
+    now = float(re.search(r"constants α_s = ([\d.]+)", operator.panel_text()).group(1))
+    assert [k for k, _, _ in before] == predicted(before, now)  # ranked by return
+    alpha = reordering_alpha(before, now)
+    operator.set_number(ALPHA, alpha)
+    operator.wait_text(f"constants α_s = {alpha:.2f}", timeout=30)
+    after = ranking(operator)
+    assert [r[1:] for r in sorted(after)] == [r[1:] for r in sorted(before)]  # the same paths, re-scored
+    assert [k for k, _, _ in after] == predicted(before, alpha) != [k for k, _, _ in before]
+    operator.page.locator("table.lunar-rescore").scroll_into_view_if_needed()
+    operator.page.screenshot(path=str(artifacts / "whatif_rescore.png"))
+    visitor = LabPage(browser, lab.visitor, width=1024, height=700)
+    try:
+        visitor.wait_text("Watching", timeout=90)
+        visitor.tab("Reward")
+        visitor.wait_for(lambda: [k for k, _, _ in ranking(visitor)] == predicted(before, alpha), timeout=30,
+                         what="the visitor's table")
+        assert visitor.is_disabled(PIN)
+    finally:
+        visitor.page.close()
+
+
+def test_fine_tune_makes_a_named_agent_and_a_before_after_card(operator, lab, artifacts):
+    operator.tab("Run")
+    operator.select("Agent", "shipped: ppo_scene1")
+    operator.tab("Train")
+    operator.wait_text("The rover drives shipped: ppo_scene1", timeout=60)
+    operator.set_number("Fine-tune minutes", 0.01)  # the trainer's least budget: one PPO rollout
+    operator.click("Fine-tune the current agent")
+    operator.wait_text("before / after", timeout=400)
+    text = operator.panel_text()
+    name = re.search(r"Fine-tune (ppo_scene1-ft-alpha[\d.]+-1)", text).group(1)
+    assert "before: shipped: ppo_scene1" in text and f"after: trained: {name}" in text
+    assert (lab.runs / name / "agent.json").is_file()
+    assert "The rover drives shipped: ppo_scene1" in text  # the fine-tuned agent waits to be picked
+    operator.dismiss_notifications()
+    operator.page.get_by_text("before / after").first.scroll_into_view_if_needed()
+    operator.page.screenshot(path=str(artifacts / "whatif_finetune.png"))
