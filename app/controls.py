@@ -15,6 +15,7 @@ is refused like a click.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import time
@@ -23,6 +24,7 @@ from typing import TYPE_CHECKING, Any, Callable, Optional, Union
 
 from lunar_env.settings import browser_controls
 
+from . import lesson_view
 from .catalog import TELEOP_ACTIONS
 from .trainer import MIN_TIMESTEPS
 
@@ -90,6 +92,13 @@ def _train(c: "ClientControls", _v: Any) -> str:
 
 C = Control
 TABS: dict[str, tuple[Union[str, Control], ...]] = {
+    "Lessons": (  # app/lesson_view.py; every browser reads the lesson the operator picks
+        C("lesson", "dropdown", "Lesson", "Sets up the lesson's stage, agent, settings and camera",
+          options=lambda c: c.session.lesson_desk.options(), initial=lambda c: c.session.lesson_desk.shown(),
+          on=lambda c, v: lesson_view.pick(c.session, v), shown=lambda c: c.session.lesson_desk.shown()),
+        C("lesson_prev", "button", "Previous lesson", on=lambda c, v: lesson_view.step(c.session, -1)),
+        C("lesson_next", "button", "Next lesson", on=lambda c, v: lesson_view.step(c.session, +1), color="green"),
+    ),
     "Run": (
         C("stage", "dropdown", "Stage", "Curriculum stage (a new map and a new episode)",
           options=lambda c: tuple(c.session.stages), initial=lambda c: c.session.stage,
@@ -107,12 +116,17 @@ TABS: dict[str, tuple[Union[str, Control], ...]] = {
           shown=lambda c: int(round(min(max(c.session.speed, 1), 60)))),
         C("follow", "checkbox", "Follow camera", "Chase the rover (this browser only)", initial=lambda c: True,
           operator_only=False),
+        C("top", "checkbox", "Top-down view", "The whole map from above (this browser only; Follow waits)",
+          initial=lambda c: False, operator_only=False),
         C("colour", "dropdown", "Terrain colour", options=("slope", "elevation"),
           initial=lambda c: c.viewer.scene.colour, on=lambda c, v: c.viewer.set_colouring(v),
           shown=lambda c: c.viewer.scene.colour),
         C("show_astar", "checkbox", "Show A* path", "Plan and draw A*'s path for every episode",
           initial=lambda c: c.session.show_astar, on=lambda c, v: c.session.set_show_astar(v),
           shown=lambda c: c.session.show_astar),
+        C("lidar_all", "checkbox", "All 180 lidar rays", "Every ray at its full length (default: every 4th ray, "
+          "rays with no return cut to 3 m, so the fan does not hide the rover)", initial=lambda c: c.viewer.scene.lidar_all,
+          on=lambda c, v: c.viewer.scene.show_all_rays(v), shown=lambda c: c.viewer.scene.lidar_all),
         C("teleop", "buttons", "Teleop (agent: keyboard / teleop)", options=tuple(TELEOP_ACTIONS),
           on=lambda c, v: c.session.teleop(v)),
     ),
@@ -153,6 +167,10 @@ TABS: dict[str, tuple[Union[str, Control], ...]] = {
         C("save_name", "text", "Save as", "A name (letters, digits, - and _); saved under the runs folder",
           initial=lambda c: ""),
         C("save", "button", "Save trained agent", on=lambda c, v: c.session.save_agent(c.save_name.value)),
+    ),
+    "Metrics": (
+        C("clear_plots", "button", "Clear plots", "Start the charts again from the next episode (every browser)",
+          on=lambda c, v: c.session.clear_plots()),
     ),
     "Compare": (
         C("compare", "button", "Compare PPO, DQN and A*", on=lambda c, v: c.session.compare()),
@@ -284,7 +302,7 @@ class ClientControls:
                 log.exception("control failed")
                 msg = f"error: {exc}"
             if msg and event.client is not None:
-                event.client.add_notification("lunar-demo", msg, auto_close_seconds=4)
+                self.notify(msg)
 
         (handle.on_click if click else handle.on_update)(cb)
 
@@ -313,6 +331,15 @@ class ClientControls:
             if "wait" in msg.lower():
                 log.warning("wrong operator tokens from %s: backing off", self.remote)
             self.client.add_notification("Wrong token", msg, auto_close_seconds=4, color="red")
+
+    def notify(self, msg: str, title: str = "lunar-demo", color: Optional[str] = None) -> None:
+        """Show one short notice, replacing this browser's last one: toasts never pile up
+        over each other (every message also stays in the Messages panel)."""
+        last, self._notice = getattr(self, "_notice", None), None
+        if last is not None:
+            with contextlib.suppress(Exception):  # closed by its timer or by hand already
+                last.remove()
+        self._notice = self.client.add_notification(title, msg, auto_close_seconds=3, color=color)
 
     # ---------------------------------------------------------------- state
     def remove(self) -> None:

@@ -18,7 +18,10 @@ from typing import Any, Optional
 
 import numpy as np
 
-from .scene import SLIP_MAX, SLIP_STOPS, SLOPE_MAX_DEG, depth_image, legend_html, slope_stops
+from . import series as ser
+from .lesson_view import LessonPanel
+from .scene import (DEPTH_MAX_M, DEPTH_STOPS, DEPTH_TICKS, SLIP_MAX, SLIP_STOPS, SLOPE_MAX_DEG, depth_image, legend_html,
+                    slope_stops)
 
 _PLOT_HEIGHT = 170
 _X = {"x": {"time": False}}
@@ -39,6 +42,46 @@ def _fmt(v: Optional[float], fmt: str = ".3f", signed: bool = False) -> str:
     return format(v, ("+" if signed else "") + fmt)
 
 
+def every_nth(n: int) -> str:
+    """"every cell", "every 2nd cell", "every 3rd", "every 11th", "every 22nd"."""
+    if n <= 1:
+        return "every"
+    suffix = "th" if 10 <= n % 100 <= 20 else {1: "st", 2: "nd", 3: "rd"}.get(n % 10, "th")
+    return f"every {n}{suffix}"
+
+
+def elevation_legend(lo: float, hi: float, ticks: int = 4) -> str:
+    """The elevation colour bar with labels that differ: centimetres on a gentle map, and
+    "flat (±x cm)" where the whole map is within a few centimetres."""
+    span = float(hi) - float(lo)
+    stops = slope_stops(name="elevation")
+    if span < 0.05:
+        return legend_html(f"terrain elevation: flat (±{50 * span:.1f} cm)", stops, 0, 0, "",
+                           ticks=(f"{100 * lo:.1f} cm", f"{100 * hi:.1f} cm"))
+    scale, unit = (100.0, " cm") if span < 2.0 else (1.0, " m")
+    step = scale * span / ticks
+    digits = max(0, -int(math.floor(math.log10(step)))) if step < 1 else 0
+    labels = tuple(f"{scale * (lo + span * k / ticks):.{digits}f}" for k in range(ticks + 1))
+    return legend_html("terrain elevation", stops, 0, 0, "", ticks=(labels[0] + unit, *labels[1:-1], labels[-1] + unit))
+
+
+#: The Metrics tab's per-episode charts: key → (order, title, measures, scales); a measure is
+#: (name, episode-record column); the second measure of a chart is dashed. Column None:
+#: the success rate over the last 20 episodes of the series.
+METRIC_PLOTS: dict[str, tuple[float, str, tuple[tuple[str, Optional[str]], ...], dict[str, Any]]] = {
+    "return": (2, "Return per episode", (("return", "return"),), _X),
+    "success": (3, "Success rate (last 20 episodes of each series)", (("success rate", None),),
+                {**_X, "y": {"range": (0, 1)}}),
+    "path": (4, "Path length [m]", (("path length", "path_length_m"),), _X),
+    "slip": (5, "Mean slip rate (solid: measured, dashed: model, Eq. 6)",
+             (("measured", "slip_rate_measured"), ("model", "slip_rate_model")), _X),
+    "angle": (6, "Mean slip angle [deg] (solid: measured, dashed: model, Eq. 6)",
+              (("measured", "slip_angle_measured_deg"), ("model", "slip_angle_model_deg")), _X),
+    "attitude": (7, "Max |pitch| (solid) and |roll| (dashed) [deg]",
+                 (("pitch", "max_pitch_deg"), ("roll", "max_roll_deg")), _X),
+}
+
+
 class Panels:
     """Shared displays; ``tabs`` holds the containers the per-client controls go into."""
 
@@ -46,14 +89,19 @@ class Panels:
         gui = server.gui
         self.server = server
         self.header = gui.add_markdown(f"**{title}** — starting…", order=0)
-        # Per-client access line and token field go at order 1 (made in app.viewer).
-        with gui.add_folder("Live: reward terms and sensors", order=10):
+        # Per-client access line and token field go at order 1 (made in app.viewer). The
+        # tabs come next, so a click on one changes what is in view; the live terms and
+        # sensors follow them, in a folder a lecturer may fold away.
+        tabs = gui.add_tab_group(order=5)
+        self.tabs = {name: tabs.add_tab(name) for name in ("Lessons", "Run", "Reward", "Metrics", "Train", "Compare")}
+        with gui.add_folder("Live: reward terms and sensors", order=30):
             self.terms = gui.add_markdown("…", order=10)
-            self.depth = gui.add_image(np.zeros((160, 160, 3), np.uint8), label="depth camera (80×80, 0.1–10 m: warm = near)",
+            self.depth = gui.add_image(np.zeros((160, 160, 3), np.uint8), label="depth camera (80×80, warm = near)",
                                        format="jpeg", jpeg_quality=80, order=11)
-            self.legend = gui.add_html(self._legends("physics"), order=12)
-        tabs = gui.add_tab_group(order=20)
-        self.tabs = {name: tabs.add_tab(name) for name in ("Run", "Reward", "Metrics", "Train", "Compare")}
+            self.depth_scale = gui.add_html(legend_html("depth [m]", DEPTH_STOPS, 0.1, DEPTH_MAX_M, " m",
+                                                        ticks=DEPTH_TICKS), order=12)
+            self.legend = gui.add_html(self._legends("physics"), order=13)
+        self.lesson = LessonPanel(server, self.tabs["Lessons"])
         with self.tabs["Reward"]:
             # Controls come first (order < 50), the slip model below them.
             self.slip_plot = gui.add_uplot(
@@ -70,28 +118,17 @@ class Panels:
                 order=61)
             self.slip_note = gui.add_markdown("", order=62)
         with self.tabs["Metrics"]:
-            self.metrics_note = gui.add_markdown("Plots fill in as episodes end (the rover's own episodes).", order=1)
+            self.metrics_note = gui.add_markdown("Plots fill in as episodes end (the rover's own episodes).",
+                                                 order=1.5)
         # Plots with data that comes later are made on their first data: viser's uPlot never
         # draws a chart that was created with empty arrays, whatever data it gets afterwards.
         self._plot_specs = {
-            "return": ("Metrics", 2, "Return per episode", (_series("episode", "#aaa"), _series("return", "#6cf")), _X),
-            "success": ("Metrics", 3, "Success rate (last 20 episodes)",
-                        (_series("episode", "#aaa"), _series("success rate", "#3c9")), {**_X, "y": {"range": (0, 1)}}),
-            "path": ("Metrics", 4, "Path length [m]", (_series("episode", "#aaa"), _series("path length [m]", "#ddd")),
-                     _X),
-            "slip": ("Metrics", 5, "Mean slip rate", (_series("episode", "#aaa"), _series("measured", "#ffb000"),
-                                                      _series("model (Eq. 6)", "#a67", dash=(4, 4))), _X),
-            "angle": ("Metrics", 6, "Mean slip angle [deg]", (_series("episode", "#aaa"),
-                                                              _series("measured", "#ff5a5a"),
-                                                              _series("model (Eq. 6)", "#a67", dash=(4, 4))), _X),
-            "attitude": ("Metrics", 7, "Max pitch and roll [deg]", (_series("episode", "#aaa"),
-                                                                    _series("max |pitch|", "#c8f"),
-                                                                    _series("max |roll|", "#8cf")), _X),
             "train": ("Train", 62, "Training progress", (_series("seconds", "#aaa"), _series("timesteps / budget", "#6cf"),
                                                          _series("success rate (window)", "#3c9")),
                       {**_X, "y": {"range": (0, 1)}}),
         }
         self.plots: dict[str, Any] = {}
+        self._plot_labels: dict[str, tuple[str, ...]] = {}
         with self.tabs["Train"]:
             self.train_bar = gui.add_progress_bar(0.0, order=60)
             self.train_md = gui.add_markdown("No training yet. Pick an algorithm, preset and budget, then **Train**.",
@@ -110,24 +147,28 @@ class Panels:
     def _legends(mode: str, colour: str = "slope", zrange: tuple[float, float] = (0.0, 1.0)) -> str:
         note = "" if mode == "physics" else " — kinematic mode measures no slip (switch to physics)"
         terrain = (legend_html("terrain slope", slope_stops(), 0.0, SLOPE_MAX_DEG, "°") if colour == "slope" else
-                   legend_html("terrain elevation", slope_stops(name="elevation"), round(zrange[0], 1),
-                               round(zrange[1], 1), " m"))
+                   elevation_legend(*zrange))
         return (terrain
                 + legend_html("trail: measured slip ratio", SLIP_STOPS, 0.0, SLIP_MAX, "", note=note)
                 + "<div style='font-size:0.8em'>lidar: <span style='color:rgb(255,70,40)'>■ hit</span> "
                   "<span style='color:rgb(70,120,230)'>■ no return (20 m)</span> · "
                   "<span style='color:rgb(40,220,90)'>● goal (radius d_goal)</span> · "
+                  "<span style='color:#fff'>○ start</span> · "
                   "<span style='color:#fff'>— A* path</span> · "
                   "<span style='color:rgb(255,0,255)'>| rover beacon</span></div>")
 
     def update_header(self, frame, stage_label: str, provenance: str, terrain: dict[str, Any], status: str,
-                      steps_per_s: float = 0.0) -> None:
+                      steps_per_s: float = 0.0, building: str = "") -> None:
+        """``stage_label`` names the map in view; ``building`` the stage whose map is being
+        built (a stage switch), shown until that map is drawn."""
         s = frame.snap
         state = "paused" if frame.paused else f"playing at {steps_per_s:.0f} steps/s" if steps_per_s else "playing"
+        if building:
+            stage_label += f" · ⏳ **{building}**"
         self.header.content = (
             f"**lunar-demo lab** · {stage_label} · **{_md(frame.agent)}** · episode {frame.episode} (seed {frame.seed}) · "
             f"step {s['step']}/{frame.max_steps} · {s['mode']} · {state}  \n"
-            f"<small>{provenance}; drawn from every {terrain['step']}. cell ({terrain['vertices']:,} of "
+            f"<small>{provenance}; drawn from {every_nth(terrain['step'])} cell ({terrain['vertices']:,} of "
             f"{terrain['cells']:,} points; the rover feels them all)</small>  \n{status}"
         )
 
@@ -205,26 +246,60 @@ class Panels:
                                                         height=_PLOT_HEIGHT, order=order)
 
     # ------------------------------------------------------------------ metrics
-    def update_metrics(self, history: list[dict[str, Any]], last: int = 200) -> None:
-        h = history[-last:]
-        if not h:
+    def _metric_plot(self, key: str, data: tuple[np.ndarray, ...], series: tuple[dict[str, Any], ...]) -> None:
+        """Set a metrics chart; a chart whose series changed (a new what-if) is made anew,
+        as viser's uPlot keeps the series it was made with."""
+        labels = tuple(sp["label"] for sp in series)
+        h = self.plots.get(key)
+        if h is not None and self._plot_labels.get(key) == labels:
+            h.data = data
             return
+        if h is not None:
+            h.remove()
+        order, title, _measures, scales = METRIC_PLOTS[key]
+        with self.tabs["Metrics"]:
+            self.plots[key] = self.server.gui.add_uplot(data, series, title=title, scales=scales,
+                                                        height=_PLOT_HEIGHT + 40, order=order)
+        self._plot_labels[key] = labels
+
+    def clear_metrics(self) -> None:
+        """Take the per-episode charts off the page (Metrics → Clear plots)."""
+        for key in METRIC_PLOTS:
+            h = self.plots.pop(key, None)
+            if h is not None:
+                h.remove()
+            self._plot_labels.pop(key, None)
+
+    def update_metrics(self, history: list[dict[str, Any]], last: int = 200, since: Optional[int] = None) -> None:
+        """The per-episode charts: one series per run of agent, stage, mode and reward settings
+        (:mod:`app.series`), from the episodes after ``since`` (the last Clear plots)."""
+        h = ser.since(history, since, last)
+        if not h:
+            self.clear_metrics()
+            if since is not None:
+                self.metrics_note.content = (f"Plots cleared after episode {since}; they fill in again as "
+                                             "episodes end.")
+            return
+        h = h[ser.segments(h)[0].first:]  # drop the episodes of series too old to draw
+        segs = ser.segments(h)
         ep = np.array([r["episode"] for r in h], np.float64)
-
-        def col(k: str) -> np.ndarray:
-            return np.array([float(r[k]) for r in h], np.float64)
-
-        succ = col("success")
-        roll = np.array([succ[max(0, i - 19): i + 1].mean() for i in range(len(succ))])
-        self.plot("return", (ep, col("return")))
-        self.plot("success", (ep, roll))
-        self.plot("path", (ep, col("path_length_m")))
-        self.plot("slip", (ep, col("slip_rate_measured"), col("slip_rate_model")))
-        self.plot("angle", (ep, col("slip_angle_measured_deg"), col("slip_angle_model_deg")))
-        self.plot("attitude", (ep, col("max_pitch_deg"), col("max_roll_deg")))
-        ok = int(succ[-20:].sum())
-        self.metrics_note.content = (f"{len(history)} episodes so far; last 20: {ok} reached the goal. "
-                                     f"Latest: {h[-1]['agent']} on {h[-1]['stage']}, {h[-1]['termination']}.")
+        for key, (_order, _title, measures, _scales) in METRIC_PLOTS.items():
+            data, series = [ep], [_series("episode", "#aaa")]
+            for i, seg in enumerate(segs):
+                for j, (name, column) in enumerate(measures):
+                    if column is None:  # the success rate, restarted with each series
+                        y = ser.rolling_success(np.array([float(r["success"]) for r in h]), [seg])
+                    else:
+                        y = ser.split(np.array([ser.finite_or_nan(r.get(column)) for r in h]), [seg])[0]
+                    data.append(y)
+                    label = seg.label if j == 0 else f"{seg.label} ({name})"
+                    series.append(_series(label, ser.PALETTE[i % len(ser.PALETTE)], **({"dash": (4, 4)} if j else {})))
+            self._metric_plot(key, tuple(data), tuple(series))
+        ok = int(sum(bool(r["success"]) for r in h[-20:]))
+        self.metrics_note.content = (
+            f"{len(history)} episodes so far; last 20: {ok} reached the goal. Latest: {_md(h[-1]['agent'])} on "
+            f"{h[-1]['stage']}, {h[-1]['termination']}.  \n<small>A new series (colour, legend entry) starts "
+            "whenever the agent, the stage or a reward setting changes.</small>")
 
     # ------------------------------------------------------------------ training
     def update_training(self, st) -> None:

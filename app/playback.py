@@ -144,6 +144,7 @@ class Playback:
         self.show_astar = False
         self.paused = False
         self.error = ""
+        self.building = ""  # the label of the stage whose map is being built ("" when none)
         self.agent: Any = None
         self.agent_label = "loading…"
         self.action: Optional[int] = None
@@ -251,7 +252,7 @@ class Playback:
             return False
         rec = self.stats.finish(info)
         rec.update(episode=self.episode, seed=self.seed, agent=self.agent_label, stage=self.env.cfg.name,
-                   mode=self.env.cfg.mode)
+                   mode=self.env.cfg.mode, reward=dataclasses.asdict(self.env.cfg.reward))  # reward: app/series.py
         self.history.append(rec)
         del self.history[:-1000]
         self.versions.episode += 1
@@ -297,6 +298,7 @@ class Playback:
         self.new_episode()
 
     def _on_stage(self, cmd: SwitchStage) -> None:
+        self.building = cmd.label  # the header says so while the new map is built
         try:
             self.env.configure(config=cmd.cfg, new_map=True)  # forgets the old stage's map
             if cmd.heightmap is not None:
@@ -309,6 +311,8 @@ class Playback:
         except Exception as exc:  # noqa: BLE001 - a bad DEM/stage must not stop playback
             log.exception("stage switch failed")
             self.bulletin.say(f"could not switch to {cmd.stage}: {exc}", "error")
+        finally:
+            self.building = ""
 
     def _on_agent(self, cmd: UseAgent) -> None:
         fresh = self.agent is None

@@ -6,7 +6,7 @@ the display derivative of the same :class:`lunar_env.terrain.HeightMap` the rove
 on, decimated by :meth:`HeightMap.display_step` to at most ``max_vertices`` vertices (a
 1 km map at 0.5 m cells is drawn from every 5th cell; the rover still feels them all).
 
-Every per-tick update (rover pose, 180 lidar rays) is a handful of small messages; the
+Every per-tick update (rover pose, the lidar rays) is a handful of small messages; the
 trail is cut into fixed-size chunks so an update resends one chunk, not the whole path.
 Callers group an update in ``server.atomic()`` so a browser applies it in one frame.
 """
@@ -14,7 +14,7 @@ Callers group an update in ``server.atomic()`` so a browser applies it in one fr
 from __future__ import annotations
 
 import xml.etree.ElementTree as ET
-from typing import Any, Optional
+from typing import Any, Optional, Sequence, Union
 
 import numpy as np
 
@@ -29,6 +29,11 @@ TRAIL_CHUNK = 256  # segments per trail node
 TRAIL_LIFT_M = 0.06  # draw the trail this far above the ground (not hidden in the surface)
 LIDAR_HIT = (255, 70, 40)
 LIDAR_MISS = (45, 90, 190)
+#: The lidar fan as first drawn: every LIDAR_EVERY-th ray, and a ray with no return only
+#: LIDAR_MISS_DRAWN_M long, so 180 rays of 20 m do not hide a 0.5 m rover ("all rays"
+#: draws every ray at its length).
+LIDAR_EVERY = 4
+LIDAR_MISS_DRAWN_M = 3.0
 AGENT_COLOURS = {"ppo": (40, 120, 255), "dqn": (150, 90, 255), "astar": (250, 250, 250)}
 BEACON_RGB = (255, 0, 255)
 
@@ -73,6 +78,26 @@ def rover_mesh(urdf_path: str):
             mesh.visual.face_colors = np.tile(np.array(rgba, np.uint8), (len(mesh.faces), 1))
             parts.append(mesh)
     return trimesh.util.concatenate(parts)
+
+
+def lidar_segments(origin, ends, hits: np.ndarray, every_ray: bool = False) -> np.ndarray:
+    """(N, 2, 3) ray segments to draw: all of them, or (default) every LIDAR_EVERY-th ray
+    with the rays that found nothing cut to LIDAR_MISS_DRAWN_M. A ray left out is drawn
+    with zero length, so the node keeps its N segments and their colours."""
+    o = np.asarray(origin, np.float32)
+    e = np.asarray(ends, np.float32).copy()
+    if not every_ray:
+        v = e - o
+        n = np.linalg.norm(v, axis=1, keepdims=True)
+        cut = ~np.asarray(hits, bool)[:, None] & (n > LIDAR_MISS_DRAWN_M)
+        e = o + v * np.where(cut, LIDAR_MISS_DRAWN_M / np.maximum(n, 1e-9), 1.0)
+        skip = np.ones(len(e), bool)
+        skip[::LIDAR_EVERY] = False
+        e[skip] = o
+    pts = np.empty((len(e), 2, 3), np.float32)
+    pts[:, 0] = o
+    pts[:, 1] = e
+    return pts
 
 
 def polyline_segments(pts: np.ndarray) -> np.ndarray:
@@ -138,8 +163,8 @@ class SceneView:
         # with one colour over to per-segment colours later.
         self.lidar = sc.add_line_segments("/lidar", np.zeros((180, 2, 3), np.float32),
                                           np.tile(np.array(LIDAR_MISS, np.uint8), (180, 2, 1)),
-                                          thickness=1.5, thickness_units="screen")
-        self._lidar_colours = None
+                                          thickness=1.0, thickness_units="screen")
+        self.lidar_all = False  # draw every ray at its length (a Run-tab toggle)
         self._lidar_hits_key: Optional[bytes] = None
         self.goal = sc.add_icosphere("/goal/sphere", radius=1.0, color=(40, 220, 90), opacity=0.45, cast_shadow=False)
         self.goal_pole = sc.add_line_segments("/goal/pole", np.array([[[0, 0, 0], [0, 0, 4.0]]], np.float32),
@@ -153,6 +178,12 @@ class SceneView:
         self.astar = sc.add_line_segments("/astar", np.zeros((1, 2, 3), np.float32), (250, 250, 250),
                                           thickness=3.0, thickness_units="screen", visible=False)
         self._compare: dict[str, Any] = {}
+
+    def show_all_rays(self, on: bool) -> str:
+        """Draw all 180 lidar rays at their length, or (off) the lighter default fan."""
+        self.lidar_all = bool(on)
+        return ("lidar: all 180 rays at their length" if on else
+                f"lidar: every {LIDAR_EVERY}th ray, rays with no return cut to {LIDAR_MISS_DRAWN_M:g} m")
 
     # ------------------------------------------------------------------ terrain
     def set_terrain(self, hm: HeightMap) -> None:
@@ -190,13 +221,8 @@ class SceneView:
         """Pose the rover, rays and goal from a snapshot; ``trail`` also extends the trail."""
         self.rover.position = snap["position"]
         self.rover.wxyz = quat_wxyz(snap["rotation"])
-        o = np.asarray(snap["lidar_origin"], np.float32)
-        ends = np.asarray(snap["lidar_endpoints"], np.float32)
-        pts = np.empty((len(ends), 2, 3), np.float32)
-        pts[:, 0] = o
-        pts[:, 1] = ends
-        self.lidar.points = pts
         hits = np.asarray(snap["lidar_hits"], bool)
+        self.lidar.points = lidar_segments(snap["lidar_origin"], snap["lidar_endpoints"], hits, self.lidar_all)
         key = hits.tobytes()
         if key != self._lidar_hits_key:  # colours only change when the hit pattern does
             self._lidar_hits_key = key
@@ -273,22 +299,33 @@ class SceneView:
                 h.visible = True
 
 
-def depth_image(depth_m: np.ndarray, range_max: float = 10.0, scale: int = 2) -> np.ndarray:
+#: Depth picture ramp over 0..DEPTH_MAX_M (near = warm and bright, far / no return = dark blue).
+DEPTH_STOPS = ((0.0, 255, 240, 120), (0.25, 250, 150, 40), (0.5, 200, 60, 70), (0.8, 70, 40, 120), (1.0, 15, 20, 50))
+DEPTH_MAX_M = 10.0  # the depth camera's range (0.1-10 m)
+#: The depth scale's tick labels (the ramp is linear in metres; nothing is nearer than 0.1 m).
+DEPTH_TICKS = ("0.1 m", "2.5", "5", "7.5", "10 m / no return")
+
+
+def depth_image(depth_m: np.ndarray, range_max: float = DEPTH_MAX_M, scale: int = 2) -> np.ndarray:
     """An RGB picture of a depth frame: near = warm and bright, far / no return = dark blue."""
     d = np.clip(np.asarray(depth_m, np.float64) / range_max, 0.0, 1.0)
-    stops = np.array([(0.0, 255, 240, 120), (0.25, 250, 150, 40), (0.5, 200, 60, 70), (0.8, 70, 40, 120),
-                      (1.0, 15, 20, 50)], np.float64)
+    stops = np.array(DEPTH_STOPS, np.float64)
     rgb = np.stack([np.interp(d, stops[:, 0], stops[:, k]) for k in (1, 2, 3)], axis=-1).astype(np.uint8)
     if scale > 1:
         rgb = np.repeat(np.repeat(rgb, scale, axis=0), scale, axis=1)
     return rgb
 
 
-def legend_html(title: str, stops, lo: float, hi: float, unit: str, ticks: int = 4, note: str = "") -> str:
-    """A small colour bar with tick labels, for the GUI panel."""
+def legend_html(title: str, stops, lo: float, hi: float, unit: str, ticks: Union[int, Sequence[str]] = 4,
+                note: str = "") -> str:
+    """A small colour bar with tick labels, for the GUI panel (``ticks``: a count of equal
+    steps from ``lo`` to ``hi`` in ``unit``, or the labels themselves, spread evenly)."""
     grad = ", ".join(f"rgb({r},{g},{b}) {100 * v:.0f}%" for v, r, g, b in stops)
-    labels = "".join(
-        f"<span>{lo + (hi - lo) * k / ticks:g}{unit}{'+' if k == ticks else ''}</span>" for k in range(ticks + 1))
+    if isinstance(ticks, int):
+        texts = [f"{lo + (hi - lo) * k / ticks:g}{unit}{'+' if k == ticks else ''}" for k in range(ticks + 1)]
+    else:
+        texts = list(ticks)
+    labels = "".join(f"<span>{t}</span>" for t in texts)
     return (
         f"<div style='font-size:0.8em;margin:2px 0 6px 0'><div><b>{title}</b>{note}</div>"
         f"<div style='height:10px;border-radius:2px;background:linear-gradient(to right, {grad})'></div>"

@@ -31,6 +31,7 @@ from . import playback as pb
 from .bulletin import Bulletin
 from .catalog import ASTAR, TELEOP_ACTIONS, AgentCatalog, TeleopAgent
 from .jobs import Jobs
+from .lesson_view import LessonDesk, apply_lesson
 from .lab_settings import CHOICES, SETTINGS, LabSettings, value_of  # noqa: F401 - the lab's view of the table
 from .playback import Frame  # noqa: F401 - what the viewer draws
 
@@ -85,6 +86,8 @@ class LabSession:
         self.jobs = Jobs(self.runs_dir, self.catalog, self.bulletin, trainer)
         self.initial_agent = self.catalog.initial(agent, stage)
         self._preloaded = False
+        self.lesson_desk = LessonDesk(self.stages)  # which lesson is on (app/lesson_view.py)
+        self.plots_since: Optional[int] = None  # Metrics → Clear plots: plot the episodes after this one
         self.say(f"{self.stage_label()} ready: {self.heightmap.provenance.describe()}")
 
     # ================================================================ what the viewer reads
@@ -174,14 +177,19 @@ class LabSession:
             hm = hm.centered()
         return hm
 
-    def set_stage(self, stage: str) -> str:
-        """Switch stage: a new map and a new episode (the old episode is abandoned)."""
+    def set_stage(self, stage: str, settings: Optional[dict[str, Any]] = None) -> str:
+        """Switch stage: a new map and a new episode (the old episode is abandoned); ``settings``
+        (short name → value, e.g. a lesson's) go into the new stage's config."""
         if stage not in self.stages:
             return self.say(f"unknown stage '{stage}'; valid: {', '.join(self.stages)}", "warn")
         if stage == self.stage and self.settings_model.pending.name == self.env.cfg.name:
             return f"already on {self.stage_label(stage)}"
         try:
             cfg = validate(dataclasses.replace(self._stage_config(stage), mode=self.settings_model.pending.mode))
+            if settings:
+                staged = LabSettings(cfg)
+                staged.change(settings)
+                cfg = staged.pending
         except ConfigError as exc:
             return self.say(f"could not switch to {stage}: {exc}", "error")
         dem = stage == DEM_STAGE
@@ -278,6 +286,17 @@ class LabSession:
             return self.say(f"unknown agent '{label}'", "warn")
         self.catalog.request(label, self.seed)
         return self.say(f"agent {label}: loading, drives from its next step")
+
+    # ================================================================ lessons and plots
+    def apply_lesson(self, number: Any) -> str:
+        """Set up lesson ``number``'s stage, agent, settings and camera (queued; app/lesson_view.py)."""
+        return apply_lesson(self, number)
+
+    def clear_plots(self) -> str:
+        """Metrics → Clear plots: the charts start again from the next episode that ends."""
+        h = self.history
+        self.plots_since = int(h[-1]["episode"]) if h else 0
+        return self.say("plots cleared: they start again with the next episode that ends")
 
     # ================================================================ jobs
     def train(self, algo: str, preset: str, timesteps: int, stages: str = "current", n_envs: Optional[int] = None) -> str:

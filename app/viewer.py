@@ -48,6 +48,7 @@ from lunar_env.geometry import wrap_angle
 
 from .access import Access, ViserAdapter, operator_url
 from .controls import ClientControls
+from .lesson_view import LessonView
 from . import whatif
 from .panels import Panels
 from .scene import SceneView
@@ -104,6 +105,8 @@ class LabViewer:
                                         brand_color=(230, 180, 40))
         self.scene = SceneView(self.server, max_vertices=max_vertices)
         self.panels = Panels(self.server)
+        self.lessons = LessonView()  # the Lessons tab, the map-build note, lesson and top-down cameras
+        self._compare_episode: Optional[int] = None  # the episode whose comparison paths are drawn
         self.clients: dict[int, ClientControls] = {}
         self._clients_lock = threading.Lock()
         # The shared tab handles admit one `with` at a time: browsers connecting together
@@ -200,6 +203,7 @@ class LabViewer:
         with self.server.atomic():
             self.scene.set_terrain(s.heightmap)
         self.map_version = s.versions.map
+        self.drawn_stage = s.stage_label()  # the header names the map in view
         self._zrange = (float(s.heightmap.heights.min()), float(s.heightmap.heights.max()))
         f = s.frame
         pos, look = self._chase_pose(f.snap, None, back=14.0, up=7.0)
@@ -261,15 +265,17 @@ class LabViewer:
             status = f"training {st.run}: {st.timesteps:,}/{st.total:,} steps, {st.fps:.0f} steps/s"
         elif s.messages:
             status = s.messages[-1][1]
-        p.update_header(f, s.stage_label(), s.heightmap.provenance.describe(), self.scene.terrain_info(), status,
-                        s.steps_per_s())
+        building = self.lessons.building(self)
+        p.update_header(f, self.drawn_stage, self.scene.hm.provenance.describe(), self.scene.terrain_info(), status,
+                        s.steps_per_s(), building=building)
+        self.lessons.publish(self, building)
         p.update_terms(f, pending)
         p.update_depth(f)
         p.update_legend(f.snap["mode"], self.scene.colour, self._zrange)
         if self._changed("settings", s.versions.settings):
             p.update_slip_model(pending)
-        if self._changed("episode", s.versions.episode):
-            p.update_metrics(s.history)
+        if self._changed("episode", s.versions.episode) | self._changed("plots", s.plots_since):
+            p.update_metrics(s.history, since=s.plots_since)
         if s.trainer is not None and (self._changed("training", s.versions.training) or s.trainer.status.active):
             p.update_training(s.trainer.status)
         if self._changed("messages", s.versions.messages):
@@ -281,6 +287,10 @@ class LabViewer:
             p.update_compare(s.compare_result, s.compare_state)
             if s.compare_result is not None and s.compare_state == "idle":
                 self.scene.set_compare(s.compare_result)
+                self._compare_episode = f.episode
+        if self._compare_episode is not None and f.episode != self._compare_episode:
+            self._compare_episode = None  # a comparison's paths belong to its episode's task
+            self.scene.set_compare(None)
         if getattr(self, "_hide_compare", False):
             self._hide_compare = False
             self.scene.set_compare(None)
@@ -304,6 +314,8 @@ class LabViewer:
         with self._clients_lock:
             clients = list(self.clients.values())
         for c in clients:
+            if self.lessons.top_down(self, c):
+                continue  # this browser looks at the whole map from above
             if not c.follow.value:
                 c.follow_yaw = None
                 continue
