@@ -114,7 +114,7 @@ def visitor(browser, lab):
 
 def terms(page: LabPage) -> dict[str, str]:
     """The reward-terms table as {term: value}."""
-    text = page.page.locator("table").first.inner_text()
+    text = page.page.locator("table").filter(has_text="r_dis (Eq. 4").first.inner_text()  # not a lesson's table
     rows = [r.split("\t") for r in text.splitlines() if "\t" in r]
     return {r[0].strip(): r[-1].strip() for r in rows}
 
