@@ -337,19 +337,27 @@ def start(session, label: str, settings: Optional[dict[str, Any]] = None) -> str
         return session.say(f"unknown agent '{label}' for B", "warn")
     if label == TELEOP:
         return session.say("B cannot be driven by hand: pick a policy, A* or random for B", "warn")
-    settings = dict(settings or {})
+    lab = session.settings()
     try:
-        b_config(session.settings_model.pending, settings)
+        b_config(session.settings_model.pending, dict(settings or {}))
     except ConfigError as exc:
         return session.say(f"B's settings: {exc}", "warn")
+    settings = {k: v for k, v in (settings or {}).items() if lab.get(k) != v}  # what B changes
     stop(session, quiet=True)
     seed = session.seed
     run = ABRun(session, label, None, settings, build=lambda: session.catalog.build(label, seed))
     session.ab = run
     run.start()
-    shown = ", ".join(f"{k} = {v:g}" if isinstance(v, float) else f"{k} = {v}" for k, v in settings.items())
+    shown = settings_text(settings)
     return session.say(f"A/B: B = {label}" + (f" with {shown}" if shown else "") +
                        " joins from the rover's next episode, on the same tasks (cyan rover)")
+
+
+def settings_text(settings: dict[str, Any]) -> str:
+    """``{"alpha_s": 0.0}`` → ``"α_s = 0"``."""
+    name = {"alpha_s": "α_s", "theta_max": "θ_max", "phi_max": "φ_max"}
+    return ", ".join(f"{name.get(k, k)} = {v:g}" if isinstance(v, float) else f"{name.get(k, k)} = {v}"
+                     for k, v in settings.items())
 
 
 def stop(session, quiet: bool = False) -> str:

@@ -16,7 +16,7 @@ import numpy as np
 
 from lunar_env.geometry import quat_wxyz
 
-from .ab import FIGURES, MIN_PAIRS, ABRun
+from .ab import FIGURES, MIN_PAIRS, ABRun, settings_text
 from .scene import TRAIL_LIFT_M, polyline_segments, rover_mesh
 
 B_RGB = (0, 230, 255)  # cyan: no terrain, ray, path or beacon colour is (the browser test looks for it)
@@ -41,7 +41,7 @@ def card_markdown(ab: Optional[ABRun], a_label: str, min_pairs: int = MIN_PAIRS)
         return _IDLE.format(n=min_pairs)
     c = ab.card.counts()
     n = c["episodes"]
-    b_set = ", ".join(f"{k} = {v:g}" if isinstance(v, float) else f"{k} = {v}" for k, v in ab.settings.items())
+    b_set = settings_text(ab.settings)
     head = (f"**A/B** on the same tasks — **A**: {_md(a_label)} (the lab's settings) · **B** (cyan): "
             f"{_md(ab.label)}" + (f" with {_md(b_set)}" if b_set else " (the same settings)") +
             f" · {n} paired episode{'s' if n != 1 else ''}" + ("" if ab.running else " · **stopped**"))
@@ -165,3 +165,63 @@ class ABView:
         if key != self._key:
             self._key = key
             self.card.content = card_markdown(ab, a_label)
+
+
+# ---------------------------------------------------------------------- the viewer's hooks
+class _Views:
+    """The A/B card and B's nodes, the Sweeps card and plot, made on the publisher's first pass."""
+
+    def __init__(self, viewer) -> None:
+        from .sweeps_view import SweepsPanel
+
+        tabs = viewer.panels.tabs
+        self.ab = ABView(viewer.server, tabs["Compare"])
+        self.sweeps = SweepsPanel(viewer.server, tabs["Sweeps"]) if "Sweeps" in tabs else None
+
+
+def publish_scene(viewer) -> None:
+    """Inside the scene's ``server.atomic()``: pose B beside the lab's rover."""
+    views = viewer.__dict__.get("_ab_views")
+    if views is not None:
+        views.ab.update_scene(viewer.session.ab)
+
+
+def publish(viewer, f) -> None:
+    """At ``gui_hz``, under the viewer's tab lock: the A/B card, the Sweeps tab, the pickers."""
+    from .catalog import TELEOP
+    from .sweeps_view import sync_pickers
+
+    s = viewer.session
+    views = viewer.__dict__.get("_ab_views")
+    if views is None:
+        views = viewer.__dict__["_ab_views"] = _Views(viewer)
+    views.ab.update_card(s.ab, s.agent_label)
+    lab = s.sweeps
+    if views.sweeps is not None:
+        views.sweeps.update(lab)
+    b_options = [o for o in s.agent_options() if o != TELEOP]
+    with viewer._clients_lock:
+        clients = list(viewer.clients.values())
+    for c in clients:
+        try:
+            sync_pickers(c, lab, b_options)
+        except Exception:  # noqa: BLE001 - a browser that just left
+            pass
+
+
+# ---------------------------------------------------------------------- the Compare tab's A/B controls (app/controls.py)
+def b_options(session) -> tuple[str, ...]:
+    from .catalog import TELEOP
+
+    return tuple(o for o in session.agent_options() if o != TELEOP)
+
+
+def b_initial(session) -> str:
+    opts = b_options(session)
+    return session.agent_label if session.agent_label in opts else opts[0]
+
+
+def on_ab_buttons(c, value: str) -> str:
+    if value == "stop A/B":
+        return c.session.stop_ab()
+    return c.session.start_ab(c.ab_agent.value, {"alpha_s": float(c.ab_alpha.value)})

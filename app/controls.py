@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING, Any, Callable, Optional, Union
 
 from lunar_env.settings import browser_controls
 
-from . import lesson_view
+from . import ab_view, lesson_view, sweeps_view
 from .catalog import TELEOP_ACTIONS
 from .trainer import MIN_TIMESTEPS
 
@@ -175,6 +175,31 @@ TABS: dict[str, tuple[Union[str, Control], ...]] = {
     "Compare": (
         C("compare", "button", "Compare PPO, DQN and A*", on=lambda c, v: c.session.compare()),
         C("clear", "button", "Hide comparison paths", on=lambda c, v: c.viewer.hide_compare()),
+        # Side by side (app/ab.py): a second rover B on the same tasks
+        C("ab_agent", "dropdown", "B's agent", "The second rover (cyan); A is the lab's rover. The same agent with "
+          "another α_s is a what-if too", options=lambda c: ab_view.b_options(c.session),
+          initial=lambda c: ab_view.b_initial(c.session)),
+        C("ab_alpha", "number", "B's α_s", "B's Eq. 3 safety weight (A keeps the lab's)", lo=SPECS["alpha_s"]["lo"],
+          hi=SPECS["alpha_s"]["hi"], step=0.05, initial=lambda c: c.session.settings()["alpha_s"]),
+        C("ab_go", "buttons", "Side by side (A/B)", options=("start A/B", "stop A/B"), on=ab_view.on_ab_buttons),
+    ),
+    "Sweeps": (  # app/sweep_lab.py, app/sweeps_view.py
+        C("sweep_study", "dropdown", "Sweep study", "The study in view (every browser sees it)",
+          options=lambda c: sweeps_view.study_choices(c.session),
+          initial=lambda c: sweeps_view.study_choices(c.session)[0], on=sweeps_view.on_study),
+        C("sweep_trial", "dropdown", "Sweep trial", "A finished trial of the study in view",
+          options=lambda c: sweeps_view.trial_choices(c.session),
+          initial=lambda c: sweeps_view.trial_choices(c.session)[0]),
+        C("sweep_use", "buttons", "Trial's agent", options=("drive the rover", "run as B"),
+          on=sweeps_view.on_trial_buttons),
+        C("sweep_values", "text", "Sweep α_s values", "A grid on this stage: each value trains one agent",
+          initial=lambda c: "0, 0.5, 1"),
+        C("sweep_steps", "number", "Steps per trial", "Training budget of each trial (kinematic)", lo=512,
+          hi=200_000, step=256, initial=lambda c: 2048),
+        C("sweep_episodes", "number", "Eval episodes per trial", "Held-out tasks each trial is scored on", lo=2,
+          hi=50, step=1, initial=lambda c: 5),
+        C("sweep_go", "buttons", "Sweep", "A separate process; finished trials stay when stopped",
+          options=("start sweep", "stop sweep"), on=sweeps_view.on_sweep_buttons),
     ),
 }
 del C

@@ -226,11 +226,14 @@ class Jobs:
         self._pool.submit(self._run_compare, task, stage_label, current)
 
     def _run_compare(self, task: dict[str, Any], stage_label: str, current: str) -> None:
-        from lunar_demo.agents.evaluate import PAPER_TABLE5, run_episode
+        from lunar_demo.agents.evaluate import run_episode
         from lunar_demo.agents.metrics import aggregate
         from lunar_env.env import LunarRoverEnv
 
-        out: dict[str, Any] = {"agents": {}, "paths": {}, "planned": None, "missing": {}, "paper": PAPER_TABLE5,
+        from .compare_card import paper_figures
+
+        out: dict[str, Any] = {"agents": {}, "paths": {}, "planned": None, "missing": {},
+                               "paper": paper_figures(task["cfg"].name),
                                "stage": stage_label, "start": task["start"], "goal": task["goal"],
                                "mode": task["cfg"].mode}
         env = None

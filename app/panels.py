@@ -93,7 +93,8 @@ class Panels:
         # tabs come next, so a click on one changes what is in view; the live terms and
         # sensors follow them, in a folder a lecturer may fold away.
         tabs = gui.add_tab_group(order=5)
-        self.tabs = {name: tabs.add_tab(name) for name in ("Lessons", "Run", "Reward", "Metrics", "Train", "Compare")}
+        self.tabs = {name: tabs.add_tab(name) for name in ("Lessons", "Run", "Reward", "Metrics", "Train", "Compare",
+                                                                 "Sweeps")}
         with gui.add_folder("Live: reward terms and sensors", order=30):
             self.terms = gui.add_markdown("…", order=10)
             self.depth = gui.add_image(np.zeros((160, 160, 3), np.uint8), label="depth camera (80×80, warm = near)",
@@ -329,40 +330,11 @@ class Panels:
 
     # ------------------------------------------------------------------ compare
     def update_compare(self, result: Optional[dict[str, Any]], state: str) -> None:
-        if state == "running":
-            self.compare_md.content = "**Compare:** running PPO, DQN and A* from this episode's start and goal…"
-            return
-        if not result:
-            return
-        names = [("ppo", "PPO"), ("dqn", "DQN"), ("astar", "A*")]
-        rows = [
-            ("result", None, lambda r: r.get("termination", "—")),
-            ("path length [m]", "path_length_m", lambda r: _fmt(r.get("path_length_all_m"), ".1f")),
-            ("slip rate (measured)", "slip_rate", lambda r: _fmt(r.get("slip_rate_measured"), ".4f")),
-            ("slip angle [deg] (measured)", "slip_angle_deg", lambda r: _fmt(r.get("slip_angle_measured_deg"), ".3f")),
-            ("slip rate (model)", None, lambda r: _fmt(r.get("slip_rate_model"), ".4f")),
-            ("max pitch [deg]", "max_pitch_deg", lambda r: _fmt(r.get("max_pitch_deg"), ".2f")),
-            ("max roll [deg]", "max_roll_deg", lambda r: _fmt(r.get("max_roll_deg"), ".2f")),
-        ]
-        paper = result.get("paper", {})
-        head = "| Table 5 | " + " | ".join(n for _, n in names) + " |\n|---|" + "---|" * len(names)
-        body = []
-        for label, pkey, get in rows:
-            cells = []
-            for key, _ in names:
-                r = result["agents"].get(key)
-                v = get(r) if r is not None else "—"
-                if pkey and pkey in paper.get(key, {}):
-                    v += f" [{paper[key][pkey]:g}]"
-                cells.append(v)
-            body.append(f"| {label} | " + " | ".join(cells) + " |")
-        agents = "; ".join(f"{n}: {result['agents'][k]['label']}" for k, n in names if k in result["agents"])
-        missing = "  \n".join(f"{k.upper()}: {m}" for k, m in result.get("missing", {}).items())
-        self.compare_md.content = (
-            f"**Compare** on {result['stage']} ({result['mode']} mode), one episode from the same start and goal. "
-            f"Paths: PPO blue, DQN violet, A* white.  \n" + head + "\n" + "\n".join(body) +
-            "\n\n[paper's Table 5 in brackets: means over 10 start/goal pairs > 500 m apart on its test scenes, "
-            "so expect other numbers on this map]  \n" + agents + ("  \n" + missing if missing else ""))
+        from .compare_card import compare_markdown  # the paper's figures only beside what they measure
+
+        text = compare_markdown(result, state)
+        if text is not None:
+            self.compare_md.content = text
 
     # ------------------------------------------------------------------ log
     def update_log(self, messages) -> None:

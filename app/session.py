@@ -147,6 +147,8 @@ class LabSession:
     def close(self) -> None:
         """Stop playback, jobs and training; release the env."""
         self.stop_ab()
+        if self.__dict__.get("_sweeps") is not None:
+            self._sweeps.close()
         if self.__dict__.get("_rescore") is not None:
             self._rescore.close()
         self.playback.stop()
@@ -338,6 +340,13 @@ class LabSession:
         from . import ab
 
         return ab.stop(self)
+
+    @property
+    def sweeps(self):
+        """The lab's sweep studies and the page's sweep (app/sweep_lab.py; made on first use)."""
+        from .sweep_lab import lab_of
+
+        return lab_of(self)
 
     # ================================================================ what-if re-scoring (app/rescore.py)
     rescore_paths_shown = True  # the candidate paths are drawn in the 3D view

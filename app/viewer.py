@@ -49,7 +49,7 @@ from lunar_env.geometry import wrap_angle
 from .access import Access, ViserAdapter, operator_url
 from .controls import ClientControls
 from .lesson_view import LessonView
-from . import whatif
+from . import ab_view, whatif
 from .panels import Panels
 from .scene import SceneView
 from .session import LabSession
@@ -214,6 +214,7 @@ class LabViewer:
     def _publish_scene(self, frame, trail: bool) -> None:
         with self.server.atomic():
             self.scene.update(frame.snap, d_goal=frame.reward["d_goal"], episode=frame.episode, trail=trail)
+            ab_view.publish_scene(self)  # rover B beside it (app/ab_view.py)
         self.scene_updates += 1
 
     def _changed(self, name: str, version: int) -> bool:
@@ -281,6 +282,7 @@ class LabViewer:
         if self._changed("messages", s.versions.messages):
             p.update_log(s.messages)
         whatif.publish(self, f)  # re-scoring table and paths, the Train card (app/whatif.py)
+        ab_view.publish(self, f)  # the A/B card, the Sweeps tab, their pickers (app/ab_view.py)
         if self._changed("paths", s.versions.paths):
             self.scene.set_astar(s.astar_path)
         if self._changed("compare", s.versions.compare):

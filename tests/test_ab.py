@@ -67,7 +67,7 @@ def test_b_drives_a_s_tasks_in_lock_step_and_the_card_counts_the_pairs(session):
     assert c["success_b"] == sum(p["b"]["success"] > 0 for p in ab.card.pairs)
     assert c["both"] + c["only_a"] + c["only_b"] + c["neither"] == 3
     text = card_markdown(ab, session.agent_label)
-    assert "3 paired episodes" in text and "more to go" in text and "alpha\\_s = 0" in text
+    assert "3 paired episodes" in text and "more to go" in text and "α\\_s = 0" in text
     ab.close()
 
 
