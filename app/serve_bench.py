@@ -13,6 +13,8 @@ Chromium and reports:
   updates/s and ≤ 1 MB/s while training;
 * ``rss_mb``: memory of the ``serve`` process (and with its training children) —
   target ≤ 2 GiB on scene3;
+* ``ab``: rover-pose updates per second while an A/B pair drives (Compare tab, Start A/B:
+  a second rover on the same tasks, stepped in its own env, ``app/ab.py``) — target ≥ 15;
 * ``rescore``: from setting α_s (the Reward tab's number box) to the what-if table showing
   the paths re-scored under it (``app/rescore.py``) — target ≤ 1 s.
 
@@ -98,7 +100,7 @@ def run(stage: str = "scene2", dem: Optional[Path] = None, train: bool = True, s
         "load_average_at_start": os.getloadavg()[0], "screenshots": [],
         "targets": {"first_view_s_max": 20.0 if stage == "scene3" or dem is not None or stage.startswith("test")
                     else 10.0, "scene_updates_per_s_min": 15.0, "bytes_per_s_max": 1e6, "rss_mb_max_scene3": 2048.0,
-                    "rescore_s_max": 1.0},
+                    "rescore_s_max": 1.0, "ab_updates_per_s_min": 15.0},
     }
     pw = browser = None
     if client == "chromium":
@@ -215,6 +217,8 @@ def _measure_chromium(res, browser, url, t0, pid, train, seconds, shots, log) ->
     page.tab("Reward")
     _measure_rescore(res, lambda v: page.set_number(ALPHA_LABEL, v),
                      lambda text: text.replace("</b>", "") in page.panel_text(), page.pause, log)
+    _measure_ab(res, lambda: (page.tab("Compare"), page.click("start A/B")), lambda: page.click("stop A/B"),
+                lambda: "paired episode" in page.panel_text(), page.panel_text, page.traffic, page.pause, seconds, log)
     if not train:
         return
     page.tab("Train")
@@ -251,6 +255,9 @@ def _measure_websocket(res, url, t0, pid, train, seconds, log) -> None:
     log(f"serve-bench: scene delivered after {res['scene_delivered_s']:.1f} s")
     _measure_idle(res, pid, seconds, time.sleep, c.traffic, lambda: c.text_of("lunar-demo lab"), log)
     _measure_rescore(res, lambda v: c.set(ALPHA_LABEL, v), lambda text: bool(c.text_of(text)), time.sleep, log)
+    _measure_ab(res, lambda: c.set("Side by side (A/B)", "start A/B"), lambda: c.set("Side by side (A/B)", "stop A/B"),
+                lambda: bool(c.text_of("paired episode")), lambda: c.text_of("lunar-demo lab"), c.traffic, time.sleep,
+                seconds, log)
     if not train:
         c.close()
         return
@@ -275,6 +282,26 @@ def _measure_websocket(res, url, t0, pid, train, seconds, log) -> None:
     c.close()
 
 
+def _measure_ab(res, start, stop, shows, panel_text, traffic, pause, seconds, log) -> None:
+    """Rover-pose updates reaching the client while the lab's rover and a B rover (the same
+    agent, the lab's settings) drive side by side, over up to 10 s."""
+    start()
+    t_end = time.monotonic() + 120
+    while not shows():
+        if time.monotonic() > t_end:
+            res["ab"] = {"error": "no A/B card within 120 s"}
+            return
+        pause(0.5)
+    pause(2.0)  # B has loaded its agent and joined
+    t = time.monotonic()
+    pause(min(10.0, seconds))
+    res["ab"] = traffic.rates(t)
+    res["ab"]["playback_steps_per_s"] = _playback_rate(panel_text())
+    stop()
+    log(f"serve-bench: A/B {res['ab']['scene_updates_per_s']:.1f} updates/s, "
+        f"{res['ab']['bytes_per_s'] / 1e3:.0f} kB/s")
+
+
 def _playback_rate(text: str) -> Optional[float]:
     m = re.search(r"playing at (\d+) steps/s", text)
     return float(m.group(1)) if m else None
@@ -290,8 +317,8 @@ def format_report(res: dict[str, Any]) -> str:
     if res.get("first_view_s") is not None:
         lines.append(f"  first view after       {res['first_view_s']:.1f} s  (terrain and rover drawn; target ≤ "
                      f"{res['targets']['first_view_s_max']:g} s)")
-    for key in ("idle", "training"):
-        if key in res:
+    for key in ("idle", "ab", "training"):
+        if key in res and "error" not in res[key]:
             r = res[key]
             extra = f", training at {r['train_steps_per_s']:.0f} steps/s" if r.get("train_steps_per_s") else ""
             if r.get("playback_steps_per_s"):
