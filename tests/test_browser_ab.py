@@ -2,7 +2,7 @@
 
 One ``lunar-demo serve`` (scene1 small, kinematic, A*) and one browser for the module:
 the A/B view shows two rovers (the lab's magenta beacon and B's cyan one) and the shared
-card; the Sweeps tab starts a real tiny sweep (α_s = 0, 1; 512 steps; 2 evaluation
+card; the Sweeps tab starts a real tiny sweep (α_s = 1; 512 steps; 2 evaluation
 episodes), lists its study with the trade-off plot, and loads a trial's agent into the
 rover and as B; a visitor sees it all with every control locked.
 """
@@ -127,7 +127,7 @@ def test_the_ab_view_shows_two_rovers_and_the_shared_card(operator, browser, lab
 def test_the_sweeps_view_lists_a_study_and_loads_a_trials_agent(operator, lab, artifacts):
     operator.tab("Sweeps")
     operator.wait_text("No study in this lab's runs folder yet", timeout=60)
-    operator.fill("Sweep α_s values", "0, 1")
+    operator.fill("Sweep α_s values", "1")  # one trial: the least that shows it all
     operator.set_number("Steps per trial", 512)
     operator.set_number("Eval episodes per trial", 2)
     operator.click("start sweep")
@@ -135,18 +135,18 @@ def test_the_sweeps_view_lists_a_study_and_loads_a_trials_agent(operator, lab, a
                       what="the sweep to run")
     assert re.search(r"about \d+ (s|min) left", operator.panel_text())  # the ETA
     # Trials appear as they finish; the study's row counts them.
-    operator.wait_for(lambda: re.search(r"lab-scene1-alpha_s-\S+\s+reward.alpha_s\s+2 / 0 / 0",
-                                        operator.panel_text()), timeout=240, what="both trials to finish")
+    operator.wait_for(lambda: re.search(r"lab-scene1-alpha_s-\S+\s+reward.alpha_s\s+1 / 0 / 0",
+                                        operator.panel_text()), timeout=240, what="the trial to finish")
     operator.wait_for(lambda: operator.page.get_by_text("success vs slip, a point per trial").count() > 0,
                       timeout=30, what="the trade-off plot")
     operator.open_dropdown("Sweep trial")
-    operator.page.get_by_role("option", name=re.compile(r"^#1 alpha_s=")).click(force=True)
+    operator.page.get_by_role("option", name=re.compile(r"^#0 alpha_s=1 ")).click(force=True)
     operator.click("drive the rover")
-    operator.wait_for(lambda: re.search(r"· sweep: lab-scene1-alpha_s-\S+ #1 · episode", operator.panel_text()),
+    operator.wait_for(lambda: re.search(r"· sweep: lab-scene1-alpha_s-\S+ #0 · episode", operator.panel_text()),
                       timeout=90, what="the trial's agent driving the rover")
     operator.dismiss_notifications()
     operator.screenshot(str(artifacts / "sweeps_view.png"))
     operator.click("run as B")
     operator.tab("Compare")
-    operator.wait_for(lambda: re.search(r"B \(cyan\): sweep: lab-scene1-alpha_s-\S+ #1", operator.panel_text()),
+    operator.wait_for(lambda: re.search(r"B \(cyan\): sweep: lab-scene1-alpha_s-\S+ #0", operator.panel_text()),
                       timeout=60, what="the trial's agent as B")
