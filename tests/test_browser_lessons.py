@@ -54,7 +54,7 @@ def shots(request):
 
 
 def shot(page: LabPage, folder: Optional[Path], name: str) -> None:
-    """A 1600×1000 screenshot as a 256-colour PNG (when screenshots were asked for). The
+    """A 1600×1000 screenshot as a 128-colour PNG (< 300 kB) (when screenshots were asked for). The
     browser's own "Software WebGL rendering detected" notice (headless Chromium draws
     without a GPU) is left out: a lecturer's browser does not show it."""
     if folder is None:
@@ -62,13 +62,19 @@ def shot(page: LabPage, folder: Optional[Path], name: str) -> None:
     from PIL import Image
 
     page.dismiss_notifications()
-    page.page.evaluate("""() => { for (const e of document.querySelectorAll('div')) {
-        if (e.children.length < 8 && e.textContent.trim().startsWith('Software WebGL rendering detected')) {
-            const box = e.closest('[class*="Notification"], [role="alert"]') || e; box.style.display = 'none'; } } }""")
+    page.page.evaluate("""() => {  // the largest small box that holds the notice: the card, never the page
+        let card = null, area = 0;
+        for (const e of document.querySelectorAll('div')) {
+            const r = e.getBoundingClientRect();
+            if (e.textContent.includes('Software WebGL rendering detected') && r.width < 500 && r.height < 300
+                && r.width * r.height > area) { card = e; area = r.width * r.height; }
+        }
+        if (card) card.style.visibility = 'hidden';
+    }""")
     page.pause(0.5)
     img = Image.open(io.BytesIO(page.page.screenshot())).convert("RGB")
     path = folder / name
-    img.quantize(colors=256, method=Image.Quantize.MEDIANCUT).save(path, optimize=True)
+    img.quantize(colors=128, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE).save(path, optimize=True)
 
 
 @pytest.fixture(scope="module")
