@@ -74,7 +74,10 @@ def shot(page: LabPage, folder: Optional[Path], name: str) -> None:
     page.pause(0.5)
     img = Image.open(io.BytesIO(page.page.screenshot())).convert("RGB")
     path = folder / name
-    img.quantize(colors=128, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE).save(path, optimize=True)
+    for colours in (128, 48):  # a busy top-down map needs the fewer colours to stay under 300 kB
+        img.quantize(colors=colours, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE).save(path, optimize=True)
+        if path.stat().st_size < 300_000:
+            break
 
 
 @pytest.fixture(scope="module")
