@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lunar_demo.app.scene import SceneView, rover_mesh
+from lunar_demo.app.scene import LIDAR_EVERY, SceneView, rover_mesh
 from lunar_env.geometry import quat_wxyz
 from lunar_demo.app.session import ASTAR, LabSession
 from lunar_demo.app.trainer import TrainingManager
@@ -93,7 +93,12 @@ def test_snapshot_poses_rover_rays_goal_and_trail(server, session):
     assert np.allclose(scene.rover.position, snap["position"])
     pts = scene.lidar.points
     assert pts.shape == (180, 2, 3)
-    assert np.allclose(pts[:, 1], snap["lidar_endpoints"], atol=1e-5)
+    # The default fan is light: every LIDAR_EVERY-th ray, misses cut short, the rest zero length.
+    drawn = np.linalg.norm(pts[:, 1] - pts[:, 0], axis=1) > 0
+    assert drawn.sum() <= 180 // LIDAR_EVERY + 1 and not drawn[1:LIDAR_EVERY].any()
+    scene.show_all_rays(True)
+    scene.update(snap, d_goal=1.0, episode=1, trail=True)
+    assert np.allclose(scene.lidar.points[:, 1], snap["lidar_endpoints"], atol=1e-5)
     assert np.allclose(scene.goal.position, snap["goal"])
     # Drive 40 steps: the trail grows in one chunk, then a new episode clears it.
     session.set_agent(ASTAR)
@@ -206,7 +211,12 @@ def test_compare_runs_astar_and_names_missing_agents(session):
         assert (algo in res["agents"]) == (algo in shipped) and (algo in res["missing"]) == (algo not in shipped)
         if algo in res["agents"]:
             assert len(res["paths"][algo]) >= 2
-    assert res["paper"]["astar"]["path_length_m"] == pytest.approx(691.54)
+    # Small scene1 is no task of the paper's: no Table 5 (500 m test scenes) beside it.
+    assert not res["paper"] or "astar" not in res["paper"].get("agents", {})
+    from lunar_demo.app.compare_card import paper_figures
+
+    assert paper_figures("test3")["agents"]["astar"]["path_length_m"] == pytest.approx(691.54)
+    assert paper_figures("scene1-small") == {} and "astar" not in paper_figures("scene2")["agents"]
 
 
 def test_teleop_drives_only_when_told(session):
