@@ -15,6 +15,9 @@ Chromium and reports:
   target ≤ 2 GiB on scene3;
 * ``ab``: rover-pose updates per second while an A/B pair drives (Compare tab, Start A/B:
   a second rover on the same tasks, stepped in its own env, ``app/ab.py``) — target ≥ 15;
+* ``lessons``: from picking a lesson (the Lessons tab) to its text in the page, and to its
+  scene ready (stage, agent, settings): one on the stage in view, one on another stage
+  (a new map) — target ≤ 2 s to visible;
 * ``rescore``: from setting α_s (the Reward tab's number box) to the what-if table showing
   the paths re-scored under it (``app/rescore.py``) — target ≤ 1 s.
 
@@ -100,7 +103,7 @@ def run(stage: str = "scene2", dem: Optional[Path] = None, train: bool = True, s
         "load_average_at_start": os.getloadavg()[0], "screenshots": [],
         "targets": {"first_view_s_max": 20.0 if stage == "scene3" or dem is not None or stage.startswith("test")
                     else 10.0, "scene_updates_per_s_min": 15.0, "bytes_per_s_max": 1e6, "rss_mb_max_scene3": 2048.0,
-                    "rescore_s_max": 1.0, "ab_updates_per_s_min": 15.0},
+                    "rescore_s_max": 1.0, "lesson_visible_s_max": 2.0, "ab_updates_per_s_min": 15.0},
     }
     pw = browser = None
     if client == "chromium":
@@ -219,7 +222,13 @@ def _measure_chromium(res, browser, url, t0, pid, train, seconds, shots, log) ->
                      lambda text: text.replace("</b>", "") in page.panel_text(), page.pause, log)
     _measure_ab(res, lambda: (page.tab("Compare"), page.click("start A/B")), lambda: page.click("stop A/B"),
                 lambda: "paired episode" in page.panel_text(), page.panel_text, page.traffic, page.pause, seconds, log)
+    def lessons() -> None:  # last: a lesson changes the stage and the agent
+        page.tab("Lessons")
+        _measure_lessons(res, lambda h: page.select("Lesson", h), lambda *needles: all(
+            n.replace("### ", "").replace("*", "") in page.panel_text() for n in needles), page.pause, log)
+
     if not train:
+        lessons()
         return
     page.tab("Train")
     page.set_number("Timesteps", 1_000_000)
@@ -239,6 +248,7 @@ def _measure_chromium(res, browser, url, t0, pid, train, seconds, shots, log) ->
         f"{res['training']['bytes_per_s'] / 1e3:.0f} kB/s")
     page.click("Stop")
     page.wait_for(lambda: re.search(r": (stopped|done)", page.panel_text()), timeout=120, what="training to stop")
+    lessons()
 
 
 def _measure_websocket(res, url, t0, pid, train, seconds, log) -> None:
@@ -258,8 +268,13 @@ def _measure_websocket(res, url, t0, pid, train, seconds, log) -> None:
     _measure_ab(res, lambda: c.set("Side by side (A/B)", "start A/B"), lambda: c.set("Side by side (A/B)", "stop A/B"),
                 lambda: bool(c.text_of("paired episode")), lambda: c.text_of("lunar-demo lab"), c.traffic, time.sleep,
                 seconds, log)
-    if not train:
+    def lessons() -> None:  # last: a lesson changes the stage and the agent
+        _measure_lessons(res, lambda h: c.set("Lesson", h),
+                         lambda *needles: all(n in c.text_of(needles[0]) for n in needles), time.sleep, log)
         c.close()
+
+    if not train:
+        lessons()
         return
     c.set("Timesteps", 1_000_000)
     time.sleep(0.5)
@@ -279,7 +294,32 @@ def _measure_websocket(res, url, t0, pid, train, seconds, log) -> None:
     log(f"serve-bench: training {res['training']['scene_updates_per_s']:.1f} updates/s, "
         f"{res['training']['bytes_per_s'] / 1e3:.0f} kB/s")
     c.click("Stop")
-    c.close()
+    lessons()
+
+
+def _measure_lessons(res, pick, text_has, pause, log) -> None:
+    """Seconds from picking a lesson to its heading in the page, and to its scene being ready
+    ("ready" in the lesson line): lesson 3 (scene2, the stage in view when serve-bench starts
+    on scene2), then lesson 1 (scene1: a new map)."""
+    from .lessons import load_lessons
+
+    res["lessons"] = []
+    for n in (3, 1):
+        lesson = next(l for l in load_lessons() if l.number == n)
+        t = time.monotonic()
+        pick(lesson.heading)
+        row: dict[str, Any] = {"lesson": n, "stage": lesson.stage}
+        t_end = t + 120
+        while "ready_s" not in row and time.monotonic() < t_end:
+            now = time.monotonic() - t
+            if "visible_s" not in row and text_has(f"### {lesson.heading}"):
+                row["visible_s"] = now
+            if "visible_s" in row and text_has(f"### {lesson.heading}", "camera · *ready*"):
+                row["ready_s"] = now
+            pause(0.05)
+        res["lessons"].append(row)
+        log(f"serve-bench: lesson {n} ({lesson.stage}) visible after {row.get('visible_s', float('nan')):.2f} s, "
+            f"ready after {row.get('ready_s', float('nan')):.1f} s")
 
 
 def _measure_ab(res, start, stop, shows, panel_text, traffic, pause, seconds, log) -> None:
@@ -325,6 +365,10 @@ def format_report(res: dict[str, Any]) -> str:
                 extra += f", playback {r['playback_steps_per_s']:.0f} steps/s"
             lines.append(f"  {key:<9} scene updates {r['scene_updates_per_s']:.1f}/s, websocket "
                          f"{r['bytes_per_s'] / 1e3:.0f} kB/s per client{extra}")
+    for row in res.get("lessons", []):
+        lines.append(f"  lesson {row['lesson']} ({row['stage']:<7})   visible after {row.get('visible_s', float('nan')):.2f} s "
+                     f"(target ≤ {res['targets']['lesson_visible_s_max']:g} s), ready after "
+                     f"{row.get('ready_s', float('nan')):.1f} s")
     rs = res.get("rescore") or {}
     if "median_s" in rs:
         lines.append(f"  re-scoring             {rs['median_s']:.2f} s after a slider move (median of {rs['moves']}, "
