@@ -221,11 +221,11 @@ def test_unwritable_outputs_exit_2_before_any_work(tmp_path, args, words):
     args = [a.replace("{file}", str(afile)) for a in args]
     if args[0] == "train":
         args += ["--stages", "scene1", "--small", "--timesteps", "256"]
-    t0 = time.time()
     err = _one_paragraph_error(_cli(*args))
     for w in words:
         assert w in err, err
-    assert "generated in" not in err and time.time() - t0 < 120
+    # Before any work: no map was generated, no training started (no wall-clock assert: CI is shared).
+    assert "generated in" not in err and "train:" not in err, err
     assert not Path("/sys/x").exists()
 
 
