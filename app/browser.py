@@ -207,8 +207,13 @@ class LabPage:
     # a SwiftShader page draws about one a second; callers wait for the server's effect.
     def tab(self, name: str, timeout: float = 60.0) -> None:
         t_end = time.monotonic() + timeout
+        tries = 0
         while True:
-            self.page.get_by_role("tab", name=name, exact=True).click(force=True)
+            tab = self.page.get_by_role("tab", name=name, exact=True)
+            # A forced click lands on whatever is on top at the tab's centre (a toast that
+            # arrived late); every other try dispatches the click to the tab element itself.
+            tab.click(force=True) if tries % 2 == 0 else tab.dispatch_event("click")
+            tries += 1
             try:
                 self.page.get_by_role("tab", name=name, exact=True, selected=True).wait_for(timeout=10_000)
                 return
