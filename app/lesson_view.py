@@ -20,7 +20,10 @@ from __future__ import annotations
 import logging
 import math
 import time
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, Optional
+
+import numpy as np
 
 from lunar_env.config import ConfigError
 
@@ -167,19 +170,55 @@ def lesson_markdown(desk: LessonDesk, session: "LabSession", building: str = "")
     )
 
 
+def training_curve(agent: str, width: int = 440) -> tuple[Optional[np.ndarray], str]:
+    """A shipped agent's training curve as an RGB array (``width`` px wide) and its caption;
+    (None, why) when the agent or its curve is missing."""
+    from importlib import resources
+
+    from PIL import Image
+
+    path = Path(str(resources.files("lunar_demo.assets").joinpath("agents", agent, "training_curve.png")))
+    if not path.is_file():
+        return None, f"{agent}: no training curve shipped ({path.name} missing)"
+    with Image.open(path) as im:
+        im = im.convert("RGB")
+        im = im.resize((width, max(1, round(im.height * width / im.width))), Image.LANCZOS)
+        return np.asarray(im), f"{agent}: training curve of the shipped run (assets/agents/{agent}/{path.name})"
+
+
 class LessonPanel:
-    """The lesson text in the Lessons tab (one markdown element for every browser)."""
+    """The lesson text in the Lessons tab (one markdown element for every browser), and the
+    training curves of the shipped agents a lesson names under ``figures``."""
 
     def __init__(self, server, tab) -> None:
+        self.server, self.tab = server, tab
         with tab:
             self.md = server.gui.add_markdown("Loading the lessons…", order=50)
         self._shown = ""
+        self._figures: tuple[str, ...] = ()
+        self._figure_handles: list[Any] = []
 
     def update(self, desk: LessonDesk, session: "LabSession", building: str = "") -> None:
         text = lesson_markdown(desk, session, building)
         if text != self._shown:
             self._shown = text
             self.md.content = text
+        figures = desk.lesson.figures if desk.lesson is not None else ()
+        if figures != self._figures:
+            self._show_figures(figures)
+
+    def _show_figures(self, figures: tuple[str, ...]) -> None:
+        for h in self._figure_handles:
+            h.remove()
+        self._figure_handles, self._figures = [], figures
+        with self.tab:
+            for i, agent in enumerate(figures):
+                img, caption = training_curve(agent)
+                if img is None:
+                    self._figure_handles.append(self.server.gui.add_markdown(f"<small>{caption}</small>", order=60 + i))
+                else:
+                    self._figure_handles.append(self.server.gui.add_image(img, label=caption, format="png",
+                                                                          order=60 + i))
 
 
 # =========================================================================== cameras

@@ -60,6 +60,7 @@ def test_a_lesson_file_parses_with_its_settings():
     (("Body.", ""), "no text after its front matter"),
     (("title: t", "title: t\ncolour: red"), "unknown field(s) colour"),
     (("---\nnumber", "number"), "starts with a '---' line"),
+    (("title: t", "title: t\nfigures: ppo_scene1"), "figures must be a list of shipped agents' names"),
 ])
 def test_a_broken_lesson_names_the_file_and_the_field(change, message):
     with pytest.raises(LessonError) as e:
@@ -75,3 +76,36 @@ def test_lesson_numbers_must_run_without_gaps(tmp_path):
         load_lessons(tmp_path)
     (tmp_path / "b.md").write_text(GOOD.replace("number: 1", "number: 2"))
     assert [l.number for l in load_lessons(tmp_path)] == [1, 2]
+
+
+def test_the_curriculum_lesson_shows_the_shipped_runs_training_curves():
+    import viser
+
+    from lunar_demo.app.lesson_view import LessonDesk, LessonPanel, training_curve
+
+    desk = LessonDesk(stages=["scene1", "hazards", "scene2", "scene3"])
+    (five,) = [l for l in desk.lessons if l.number == 5]
+    assert five.figures == ("ppo_scene1", "ppo_scene2", "ppo_scene3")
+    img, caption = training_curve("ppo_scene2")
+    assert img.ndim == 3 and img.shape[2] == 3 and img.shape[1] == 440 and "assets/agents/ppo_scene2" in caption
+    assert training_curve("no_such_agent")[0] is None
+    server = viser.ViserServer(port=0, verbose=False)
+    try:
+        tab = server.gui.add_tab_group().add_tab("Lessons")
+        panel = LessonPanel(server, tab)
+
+        class _Session:  # what lesson_markdown reads
+            stage, agent_label = "scene2", "shipped: ppo_scene2"
+            stage_label = staticmethod(lambda s=None: s or "scene2")
+            agent_options = staticmethod(lambda: ["shipped: ppo_scene2", "shipped: ppo_scene1"])
+            settings = staticmethod(lambda: dict(alpha_s=1.0, slip_a=0.07, slip_b=0.1, slip_c=1.32, slip_d=0.16,
+                                                 theta_max=20.0, phi_max=20.0, slip_source="model"))
+
+        desk.current = 5
+        panel.update(desk, _Session())
+        assert len(panel._figure_handles) == 3 and "Lesson 5" in panel.md.content
+        desk.current = 4
+        panel.update(desk, _Session())
+        assert panel._figure_handles == []
+    finally:
+        server.stop()

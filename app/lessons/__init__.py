@@ -12,6 +12,8 @@ Front matter fields (all required unless marked):
     settings   ``paper`` (the stage's paper values) or a mapping of setting name to value,
                applied on top of the paper values (optional; default ``paper``)
     camera     ``chase`` (behind the rover) or ``top`` (top-down map view)
+    figures    shipped agents whose training curves the lesson shows under its text
+               (optional; e.g. ``[ppo_scene1, ppo_scene2, ppo_scene3]``)
     try        the "try this" step, one or two sentences
     expect     what the class should observe when they do
 """
@@ -26,7 +28,7 @@ import yaml
 
 CAMERAS = ("chase", "top")
 _REQUIRED = ("number", "title", "stage", "agent", "camera", "try", "expect")
-_OPTIONAL = ("settings",)
+_OPTIONAL = ("settings", "figures")
 
 
 class LessonError(ValueError):
@@ -45,6 +47,8 @@ class Lesson:
     body: str
     #: Setting name → value on top of the paper values (empty: the paper's values).
     settings: Mapping[str, Any] = field(default_factory=dict)
+    #: Shipped agents whose training curves (``training_curve.png``) the lesson shows.
+    figures: tuple[str, ...] = ()
     source: str = ""
 
     @property
@@ -114,10 +118,13 @@ def parse_lesson(
                                   f"known: {', '.join(sorted(settings))}")
     else:
         raise LessonError(f"{where}: settings must be 'paper' or a mapping of setting: value")
+    figures = meta.get("figures") or []
+    if not isinstance(figures, list) or not all(isinstance(f, str) and f for f in figures):
+        raise LessonError(f"{where}: figures must be a list of shipped agents' names, not {figures!r}")
     return Lesson(
         number=number, title=str(meta["title"]), stage=str(meta["stage"]), agent=str(meta["agent"]),
         camera=str(meta["camera"]), try_this=str(meta["try"]), expect=str(meta["expect"]),
-        body=body, settings=values, source=where,
+        body=body, settings=values, figures=tuple(figures), source=where,
     )
 
 
