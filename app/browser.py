@@ -8,14 +8,19 @@ keep sessions few and short.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import os
 import re
 import shutil
+import signal
+import subprocess
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any, Optional
+from pathlib import Path
+from typing import Any, Iterator, Optional
 
 import numpy as np
 
@@ -35,6 +40,52 @@ def unavailable() -> Optional[str]:
     if not (os.path.isfile(CHROMIUM) or shutil.which(CHROMIUM)):
         return f"no Chromium at {CHROMIUM} (apt install chromium, or set LUNAR_DEMO_CHROMIUM)"
     return None
+
+
+@dataclass
+class ServedLab:
+    """A ``lunar-demo serve`` child process and the URLs it printed."""
+
+    proc: subprocess.Popen
+    operator: str
+    visitor: str
+    token: Optional[str]
+    runs: Path
+
+
+@contextlib.contextmanager
+def served_lab(args: list[str], runs: Path, cwd: Optional[Path] = None, timeout: float = 90.0) -> Iterator[ServedLab]:
+    """``lunar-demo serve ARGS --runs-dir RUNS`` until its operator and visitors' URLs (and,
+    with ``--host``, its token) are printed; at the end SIGINT and a clean exit (exit 0
+    within 120 s: CI shares two cores), killed otherwise. Its stderr goes to RUNS/stderr.log."""
+    cmd = [sys.executable, "-m", "lunar_demo.app.cli", "serve", *args, "--runs-dir", str(runs)]
+    want = {"operator", "visitor"} | ({"token"} if "--host" in args else set())
+    with open(runs / "stderr.log", "w") as err:
+        proc = subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.PIPE, stderr=err, text=True, bufsize=1)
+    got: dict[str, str] = {}
+    t_end = time.monotonic() + timeout
+    try:
+        for line in proc.stdout:
+            if "operator (" in line:
+                got["operator"] = re.search(r"(http://\S+)", line).group(1)
+            elif "visitors" in line:
+                got["visitor"] = re.search(r"(http://\S+)", line).group(1)
+            elif "operator token:" in line:
+                got["token"] = line.split("operator token:")[1].split()[0]
+            if want <= set(got) or time.monotonic() > t_end:
+                break
+        if not want <= set(got):
+            raise RuntimeError(f"serve did not print its URLs ({', '.join(sorted(want - set(got)))} missing); "
+                               f"see {runs / 'stderr.log'}")
+        yield ServedLab(proc, got["operator"], got["visitor"], got.get("token"), runs)
+        proc.send_signal(signal.SIGINT)
+        code = proc.wait(120)
+        if code != 0:
+            raise RuntimeError(f"serve exited with {code} after SIGINT; see {runs / 'stderr.log'}")
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
 
 
 def launch(playwright):

@@ -52,3 +52,16 @@ def flat_map() -> HeightMap:
 def wall_map(distance: float, height: float = 2.0, size: float = 60.0) -> HeightMap:
     """Flat map with a wall across x = ``distance`` (for collision tests)."""
     return from_function(size, 0.25, lambda x, y: np.where(x >= distance, height, 0.0))
+
+
+@pytest.fixture(scope="module")
+def browser():
+    """One headless Chromium per browser-test module (Debian's chromium via Playwright)."""
+    from playwright.sync_api import sync_playwright
+
+    from lunar_demo.app.browser import launch
+
+    with sync_playwright() as pw:
+        b = launch(pw)
+        yield b
+        b.close()

@@ -13,16 +13,12 @@ from __future__ import annotations
 
 import os
 import re
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from lunar_demo.app.browser import LabPage, canvas_report, launch, unavailable
+from lunar_demo.app.browser import canvas_report, LabPage, served_lab, unavailable
 
 pytestmark = [
     pytest.mark.browser,
@@ -34,10 +30,6 @@ ROOT = Path(__file__).resolve().parents[1]
 SHOTS: list[str] = []
 ALPHA = "α_s (Eq. 3 safety weight)"
 
-
-class Lab:
-    def __init__(self, proc, operator: str, visitor: str, token: str, runs: Path) -> None:
-        self.proc, self.operator, self.visitor, self.token, self.runs = proc, operator, visitor, token, runs
 
 
 @pytest.fixture(scope="module")
@@ -62,41 +54,9 @@ def shot(page: LabPage, folder: Path, name: str) -> str:
 
 @pytest.fixture(scope="module")
 def lab(tmp_path_factory):
-    runs = tmp_path_factory.mktemp("serve-runs")
-    # --host given: visitors watch, only the operator token may change things.
-    cmd = [sys.executable, "-m", "lunar_demo.app.cli", "serve", "--host", "127.0.0.1", "--port", "8765", "--runs-dir", str(runs),
-           "--agent", "astar"]
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=open(runs / "stderr.log", "w"), text=True,
-                            bufsize=1)
-    got: dict[str, str] = {}
-    t_end = time.monotonic() + 60
-    for line in proc.stdout:
-        if "operator (" in line:
-            got["operator"] = re.search(r"(http://\S+)", line).group(1)
-        elif "visitors" in line:
-            got["visitor"] = re.search(r"(http://\S+)", line).group(1)
-        elif "operator token:" in line:
-            got["token"] = line.split("operator token:")[1].split()[0]
-        if len(got) == 3 or time.monotonic() > t_end:
-            break
-    assert len(got) == 3, f"serve did not print its URLs; see {runs / 'stderr.log'}"
-    yield Lab(proc, got["operator"], got["visitor"], got["token"], runs)
-    proc.send_signal(signal.SIGINT)
-    try:
-        assert proc.wait(120) == 0  # generous: CI shares two cores
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-
-
-@pytest.fixture(scope="module")
-def browser():
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as pw:
-        b = launch(pw)
-        yield b
-        b.close()
+    with served_lab(["--host", "127.0.0.1", "--port", "8765", "--agent", "astar"],
+                    tmp_path_factory.mktemp("serve-runs"), cwd=ROOT) as served:
+        yield served
 
 
 @pytest.fixture(scope="module")

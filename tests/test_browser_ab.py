@@ -11,16 +11,12 @@ from __future__ import annotations
 
 import os
 import re
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from lunar_demo.app.browser import LabPage, canvas_report, launch, unavailable
+from lunar_demo.app.browser import canvas_report, LabPage, served_lab, unavailable
 
 pytestmark = [
     pytest.mark.browser,
@@ -47,43 +43,15 @@ def artifacts(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def lab(tmp_path_factory):
-    runs = tmp_path_factory.mktemp("serve-ab-runs")
-    cmd = [sys.executable, "-m", "lunar_demo.app.cli", "serve", "--host", "127.0.0.1", "--port", "8767",
-           "--runs-dir", str(runs), "--stage", "scene1", "--small", "--mode", "kinematic", "--agent", "astar"]
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=open(runs / "stderr.log", "w"), text=True,
-                            bufsize=1)
-    got: dict[str, str] = {}
-    t_end = time.monotonic() + 60
-    for line in proc.stdout:
-        if "operator (" in line:
-            got["operator"] = re.search(r"(http://\S+)", line).group(1)
-        elif "visitors" in line:
-            got["visitor"] = re.search(r"(http://\S+)", line).group(1)
-        if len(got) == 2 or time.monotonic() > t_end:
-            break
-    assert len(got) == 2, f"serve did not print its URLs; see {runs / 'stderr.log'}"
-    yield got, runs
-    proc.send_signal(signal.SIGINT)
-    try:
-        assert proc.wait(120) == 0
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-
-
-@pytest.fixture(scope="module")
-def browser():
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as pw:
-        b = launch(pw)
-        yield b
-        b.close()
+    with served_lab(["--host", "127.0.0.1", "--port", "8767", "--stage", "scene1",
+                     "--small", "--mode", "kinematic", "--agent", "astar"],
+                    tmp_path_factory.mktemp("serve-ab-runs"), cwd=ROOT) as served:
+        yield served
 
 
 @pytest.fixture(scope="module")
 def operator(browser, lab):
-    page = LabPage(browser, lab[0]["operator"], width=1280, height=800)
+    page = LabPage(browser, lab.operator, width=1280, height=800)
     page.wait_text("you may change settings", timeout=60)
     page.dismiss_notifications()
     return page
@@ -113,7 +81,7 @@ def test_the_ab_view_shows_two_rovers_and_the_shared_card(operator, browser, lab
     assert "more to go" in text  # the verdict waits for enough pairs
     operator.dismiss_notifications()
     operator.screenshot(str(artifacts / "ab_two_rovers.png"))
-    visitor = LabPage(browser, lab[0]["visitor"], width=1024, height=700)
+    visitor = LabPage(browser, lab.visitor, width=1024, height=700)
     try:
         visitor.wait_text("Watching", timeout=60)
         visitor.tab("Compare")

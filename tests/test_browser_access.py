@@ -15,16 +15,12 @@ and one Chromium for the whole file, as in ``tests/test_browser.py``:
 from __future__ import annotations
 
 import os
-import re
-import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
 
-from lunar_demo.app.browser import LabPage, ProtocolClient, launch, unavailable
+from lunar_demo.app.browser import LabPage, ProtocolClient, served_lab, unavailable
 from lunar_demo.app.controls import TABS, setting_control
 
 pytestmark = [
@@ -40,48 +36,13 @@ CONTROLS = [setting_control(c) if isinstance(c, str) else c for tab in TABS.valu
 UNLOCKED = {"Operator token"} | {c.label for c in CONTROLS if not c.operator_only}
 
 
-class Lab:
-    def __init__(self, proc, urls: dict[str, str], runs: Path) -> None:
-        self.proc, self.runs = proc, runs
-        self.operator, self.visitor, self.token = urls["operator"], urls["visitor"], urls["token"]
-
 
 @pytest.fixture(scope="module")
 def lab(tmp_path_factory):
-    runs = tmp_path_factory.mktemp("serve-access")
-    cmd = [sys.executable, "-m", "lunar_demo.app.cli", "serve", "--host", "127.0.0.1", "--port", "0", "--stage",
-           "scene1", "--small", "--mode", "kinematic", "--agent", "astar", "--runs-dir", str(runs)]
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=open(runs / "stderr.log", "w"), text=True,
-                            bufsize=1)
-    got: dict[str, str] = {}
-    t_end = time.monotonic() + 90
-    for line in proc.stdout:
-        if "operator (" in line:
-            got["operator"] = re.search(r"(http://\S+)", line).group(1)
-        elif "visitors" in line:
-            got["visitor"] = re.search(r"(http://\S+)", line).group(1)
-        elif "operator token:" in line:
-            got["token"] = line.split("operator token:")[1].split()[0]
-        if len(got) == 3 or time.monotonic() > t_end:
-            break
-    assert len(got) == 3, f"serve did not print its URLs; see {runs / 'stderr.log'}"
-    yield Lab(proc, got, runs)
-    proc.send_signal(signal.SIGINT)
-    try:
-        assert proc.wait(120) == 0
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-
-
-@pytest.fixture(scope="module")
-def browser():
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as pw:
-        b = launch(pw)
-        yield b
-        b.close()
+    with served_lab(["--host", "127.0.0.1", "--port", "0", "--stage", "scene1",
+                     "--small", "--mode", "kinematic", "--agent", "astar"],
+                    tmp_path_factory.mktemp("serve-access"), cwd=ROOT) as served:
+        yield served
 
 
 @pytest.fixture(scope="module")

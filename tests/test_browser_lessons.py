@@ -13,16 +13,13 @@ from __future__ import annotations
 import io
 import os
 import re
-import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 from typing import Optional
 
 import pytest
 
-from lunar_demo.app.browser import LabPage, launch, unavailable
+from lunar_demo.app.browser import LabPage, served_lab, unavailable
 from lunar_demo.app.lessons import load_lessons
 
 pytestmark = [
@@ -82,45 +79,17 @@ def shot(page: LabPage, folder: Optional[Path], name: str) -> None:
 
 @pytest.fixture(scope="module")
 def lab(tmp_path_factory):
-    runs = tmp_path_factory.mktemp("lesson-runs")
-    cmd = [sys.executable, "-m", "lunar_demo.app.cli", "serve", "--host", "127.0.0.1", "--port", "8766", "--small",
-           "--stage", "scene2", "--agent", "astar", "--runs-dir", str(runs)]
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=open(runs / "stderr.log", "w"), text=True,
-                            bufsize=1)
-    got: dict[str, str] = {}
-    t_end = time.monotonic() + 60
-    for line in proc.stdout:
-        if "operator (" in line:
-            got["operator"] = re.search(r"(http://\S+)", line).group(1)
-        elif "visitors" in line:
-            got["visitor"] = re.search(r"(http://\S+)", line).group(1)
-        if len(got) == 2 or time.monotonic() > t_end:
-            break
-    assert len(got) == 2, f"serve did not print its URLs; see {runs / 'stderr.log'}"
-    yield got
-    proc.send_signal(signal.SIGINT)
-    try:
-        assert proc.wait(120) == 0
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-
-
-@pytest.fixture(scope="module")
-def browser():
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as pw:
-        b = launch(pw)
-        yield b
-        b.close()
+    with served_lab(["--host", "127.0.0.1", "--port", "8766",
+                     "--small", "--stage", "scene2", "--agent", "astar"],
+                    tmp_path_factory.mktemp("lesson-runs"), cwd=ROOT) as served:
+        yield served
 
 
 @pytest.fixture(scope="module")
 def pages(browser, lab):
     """The lecturer's page (1600×1000, the screenshots' size) and a visitor's, loading together."""
-    op = LabPage(browser, lab["operator"], width=1600, height=1000)
-    vis = LabPage(browser, lab["visitor"], width=1024, height=700)
+    op = LabPage(browser, lab.operator, width=1600, height=1000)
+    vis = LabPage(browser, lab.visitor, width=1024, height=700)
     op.wait_text("you may change settings", timeout=90)
     vis.wait_text("Watching", timeout=90)
     op.dismiss_notifications()

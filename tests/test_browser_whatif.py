@@ -12,15 +12,11 @@ from __future__ import annotations
 
 import os
 import re
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import pytest
 
-from lunar_demo.app.browser import LabPage, launch, unavailable
+from lunar_demo.app.browser import LabPage, served_lab, unavailable
 
 pytestmark = [
     pytest.mark.browser,
@@ -35,10 +31,6 @@ ROWS_JS = """() => Array.from(document.querySelectorAll('table.lunar-rescore tbo
     tr => [tr.dataset.key, parseFloat(tr.dataset.rdis), parseFloat(tr.dataset.rsafe)])"""
 
 
-class Lab:
-    def __init__(self, proc, operator: str, visitor: str, runs: Path) -> None:
-        self.proc, self.operator, self.visitor, self.runs = proc, operator, visitor, runs
-
 
 @pytest.fixture(scope="module")
 def artifacts(tmp_path_factory):
@@ -49,38 +41,9 @@ def artifacts(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def lab(tmp_path_factory):
-    runs = tmp_path_factory.mktemp("whatif-serve-runs")
-    cmd = [sys.executable, "-m", "lunar_demo.app.cli", "serve", "--host", "127.0.0.1", "--port", "8771",
-           "--runs-dir", str(runs), "--agent", "astar", "--stage", "hazards", "--small"]
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=open(runs / "stderr.log", "w"), text=True,
-                            bufsize=1)
-    got: dict[str, str] = {}
-    t_end = time.monotonic() + 60
-    for line in proc.stdout:
-        if "operator (" in line:
-            got["operator"] = re.search(r"(http://\S+)", line).group(1)
-        elif "visitors" in line:
-            got["visitor"] = re.search(r"(http://\S+)", line).group(1)
-        if len(got) == 2 or time.monotonic() > t_end:
-            break
-    assert len(got) == 2, f"serve did not print its URLs; see {runs / 'stderr.log'}"
-    yield Lab(proc, got["operator"], got["visitor"], runs)
-    proc.send_signal(signal.SIGINT)
-    try:
-        assert proc.wait(120) == 0
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-
-
-@pytest.fixture(scope="module")
-def browser():
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as pw:
-        b = launch(pw)
-        yield b
-        b.close()
+    with served_lab(["--host", "127.0.0.1", "--port", "8771", "--agent", "astar", "--stage", "hazards", "--small"],
+                    tmp_path_factory.mktemp("whatif-serve-runs"), cwd=ROOT) as served:
+        yield served
 
 
 @pytest.fixture(scope="module")
