@@ -14,6 +14,7 @@ from typing import Any, Optional
 import numpy as np
 
 from .rescore import CANDIDATES, RescoreResult
+from .scene import draw_path
 
 LIFT_M = 0.18  # [m] candidate paths float this far above the terrain (over the rover's trail)
 TABLE_CLASS = "lunar-rescore"  # the table's class (the browser tests find it by this)
@@ -99,18 +100,7 @@ class RescoreView:
         scores = {sc.key: sc for sc in (res.scores if res is not None else ())}
         with self.server.atomic():
             for key, (_label, colour) in CANDIDATES.items():
-                sc, h = scores.get(key), self._lines.get(key)
-                if sc is None or len(sc.points) < 2:
-                    if h is not None:
-                        h.visible = False
-                    continue
-                pts = np.asarray(sc.points, np.float32).copy()
-                pts[:, 2] += LIFT_M
-                seg = np.stack([pts[:-1], pts[1:]], axis=1)
-                if h is None:
-                    self._lines[key] = self.server.scene.add_line_segments(
-                        f"/rescore/{key}", seg, colour, thickness=3.0, thickness_units="screen")
-                else:
-                    h.points = seg
-                    h.visible = True
+                sc = scores.get(key)
+                draw_path(self.server.scene, self._lines, key, f"/rescore/{key}", None if sc is None else sc.points,
+                          colour, LIFT_M, 3.0)
 

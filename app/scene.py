@@ -106,6 +106,24 @@ def polyline_segments(pts: np.ndarray) -> np.ndarray:
     return np.stack([pts[:-1], pts[1:]], axis=1)
 
 
+def draw_path(scene, handles: dict, key: str, node: str, points, colour, lift_m: float, thickness: float) -> None:
+    """Show ``points`` (N, 3) as the line node ``handles[key]`` (made on first use under
+    ``node``), lifted ``lift_m`` above the ground; hide it when there is no path."""
+    h = handles.get(key)
+    if points is None or len(points) < 2:
+        if h is not None:
+            h.visible = False
+        return
+    pts = np.asarray(points, np.float32).copy()
+    pts[:, 2] += lift_m
+    seg = polyline_segments(pts)
+    if h is None:
+        handles[key] = scene.add_line_segments(node, seg, colour, thickness=thickness, thickness_units="screen")
+    else:
+        h.points = seg
+        h.visible = True
+
+
 #: Trail ramp (position, r, g, b): cyan (no slip) → yellow → red; unlike the slope ramp's
 #: greens it stands out on the terrain.
 SLIP_STOPS = ((0.0, 80, 210, 255), (0.35, 255, 250, 90), (0.7, 255, 140, 30), (1.0, 235, 30, 30))
@@ -282,21 +300,8 @@ class SceneView:
         """The three agents' paths of a comparison (hidden when ``result`` is None)."""
         paths = (result or {}).get("paths", {})
         for key, colour in AGENT_COLOURS.items():
-            p = paths.get(key)
-            h = self._compare.get(key)
-            if p is None or len(p) < 2:
-                if h is not None:
-                    h.visible = False
-                continue
-            pts = np.asarray(p, np.float32).copy()
-            pts[:, 2] += 2 * TRAIL_LIFT_M
-            seg = polyline_segments(pts)
-            if h is None:
-                self._compare[key] = self.server.scene.add_line_segments(
-                    f"/compare/{key}", seg, colour, thickness=3.5, thickness_units="screen")
-            else:
-                h.points = seg
-                h.visible = True
+            draw_path(self.server.scene, self._compare, key, f"/compare/{key}", paths.get(key), colour,
+                      2 * TRAIL_LIFT_M, 3.5)
 
 
 #: Depth picture ramp over 0..DEPTH_MAX_M (near = warm and bright, far / no return = dark blue).
