@@ -13,6 +13,7 @@ from __future__ import annotations
 import os
 import re
 from pathlib import Path
+from typing import Optional
 
 import pytest
 
@@ -64,25 +65,43 @@ def predicted(rows, alpha: float) -> list[str]:
     return [k for k, _, _ in sorted(rows, key=lambda r: -(r[1] + alpha * r[2]))]
 
 
-def reordering_alpha(rows, now: float) -> float:
+def reordering_alpha(rows, now: float) -> Optional[float]:
     """An α_s in the control's range [0, 5] whose order differs from the one at ``now``, with no
-    near-tie between unequal returns (the server sums per step, the prediction once: ~1e-12 apart)."""
+    near-tie between unequal returns (the server sums per step, the prediction once: ~1e-12 apart);
+    None when no α_s reorders them (e.g. A* drove the straight line: one path dominates)."""
     order = predicted(rows, now)
     for alpha in sorted((round(0.05 * k, 2) for k in range(101)), key=lambda a: -abs(a - now)):
         totals = sorted((r[1] + alpha * r[2] for r in rows), reverse=True)
         gaps = [a - b for a, b in zip(totals, totals[1:]) if a != b]
         if predicted(rows, alpha) != order and min(gaps, default=1.0) > 1e-6:
             return alpha
-    raise AssertionError(f"no α_s in [0, 5] reorders these paths: {rows}")
+    return None
+
+
+def alpha_now(page: LabPage) -> float:
+    return float(re.search(r"constants α_s = ([\d.]+)", page.panel_text()).group(1))
+
+
+def pin_a_reorderable_task(page: LabPage, tries: int = 8):
+    """Pin a task whose candidate paths some α_s reorders. A task where one path is both shorter and
+    safer has no such α_s (seen in CI: A* drove the straight line), so unpin and take a later episode."""
+    seen = []
+    for _ in range(tries):
+        page.wait_for(lambda: len(ranking(page)) >= 3, timeout=120, what="the re-scoring table")
+        page.field(PIN).click(force=True)
+        page.wait_text("pinned (new episodes are not taken)", timeout=30)
+        rows, now = ranking(page), alpha_now(page)
+        if reordering_alpha(rows, now) is not None:
+            return rows, now
+        seen.append(rows)
+        page.field(PIN).click(force=True)  # unpin: the next ended episode becomes the task
+        page.wait_for(lambda: ranking(page) != rows, timeout=180, what="a new re-scored task")
+    raise AssertionError(f"no α_s in [0, 5] reorders the paths of {tries} tasks: {seen}")
 
 
 def test_rescoring_reorders_paths_when_alpha_s_moves(operator, browser, lab, artifacts):
     operator.tab("Reward")
-    operator.wait_for(lambda: len(ranking(operator)) >= 3, timeout=120, what="the re-scoring table")
-    operator.field(PIN).click(force=True)
-    operator.wait_text("pinned (new episodes are not taken)", timeout=30)
-    before = ranking(operator)
-    now = float(re.search(r"constants α_s = ([\d.]+)", operator.panel_text()).group(1))
+    before, now = pin_a_reorderable_task(operator)
     assert [k for k, _, _ in before] == predicted(before, now)  # ranked by return
     alpha = reordering_alpha(before, now)
     operator.set_number(ALPHA, alpha)
