@@ -19,6 +19,7 @@ from stable_baselines3.common.utils import update_learning_rate
 
 from lunar_env.config import ConfigError
 
+from .aux_hazard import HazardAuxMixin
 from .networks import network
 
 
@@ -48,6 +49,9 @@ class PPOPreset:
     # statistics to act.
     normalize_reward: bool = False  # [-] scale rewards by a running std of the discounted return
     ent_anneal: bool = False  # [-] entropy bonus falls linearly from ent_coef to 0 over the run
+    # An auxiliary head on the actor's latent layer learns, from the true map, which
+    # headings are blocked 3 m ahead (agents/aux_hazard.py); 0 turns it off.
+    aux_hazard: float = 0.0  # [-] weight of the head's cross-entropy in the auxiliary phase
 
 
 @dataclass(frozen=True)
@@ -129,8 +133,13 @@ class DualLrActorCriticPolicy(ActorCriticPolicy):
         )
 
 
-class DualLrPPO(PPO):
-    """PPO whose learning-rate schedule is scaled per parameter group (actor vs critic)."""
+class DualLrPPO(HazardAuxMixin, PPO):
+    """PPO whose learning-rate schedule is scaled per parameter group (actor vs critic),
+    with the optional auxiliary hazard phase (``aux_hazard`` > 0, :class:`HazardAuxMixin`)."""
+
+    def __init__(self, *args: Any, aux_hazard: float = 0.0, **kwargs: Any) -> None:
+        self.aux_hazard = float(aux_hazard)  # read by _setup_model, which PPO's __init__ calls
+        super().__init__(*args, **kwargs)
 
     def _update_learning_rate(self, optimizers) -> None:
         lr = self.lr_schedule(self._current_progress_remaining)
@@ -160,7 +169,7 @@ def make_model(algo: str, cfg, env, seed: int, tensorboard_log: str | None = Non
             DualLrActorCriticPolicy, env, learning_rate=cfg.critic_lr, n_steps=cfg.n_steps,
             batch_size=cfg.batch_size, n_epochs=cfg.n_epochs, gamma=cfg.gamma, gae_lambda=cfg.gae_lambda,
             clip_range=cfg.clip_range, ent_coef=cfg.ent_coef, vf_coef=cfg.vf_coef,
-            max_grad_norm=cfg.max_grad_norm, policy_kwargs=policy_kwargs, **common,
+            max_grad_norm=cfg.max_grad_norm, policy_kwargs=policy_kwargs, aux_hazard=cfg.aux_hazard, **common,
         )
     if algo == "dqn":
         policy_kwargs = dict(features_extractor_class=extractor, features_extractor_kwargs=fx_kwargs,

@@ -25,6 +25,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from .aux_hazard import agent_space
+
 
 class AgentError(ValueError):
     """An agent file is missing, corrupt, or made for another observation space."""
@@ -147,7 +149,8 @@ def save_policy(model, folder: Path, algo: str, preset_cfg, meta: dict[str, Any]
         "algo": algo,
         "network": preset_cfg.network,
         "preset": dataclasses.asdict(preset_cfg),
-        "observation_space": describe_space(model.observation_space),
+        # without the training-only labels (agents/aux_hazard.py): the agent acts on its sensors
+        "observation_space": describe_space(agent_space(model.observation_space)),
         "action_space": describe_space(model.action_space),
         **meta,
     }
@@ -217,7 +220,7 @@ def load_policy(folder: Path, observation_space: gym.Space, action_space: gym.Sp
 
     folder = Path(folder)
     info = read_agent_info(folder)
-    want_obs, want_act = describe_space(observation_space), describe_space(action_space)
+    want_obs, want_act = describe_space(agent_space(observation_space)), describe_space(action_space)
     if info.get("observation_space") != want_obs or info.get("action_space") != want_act:
         raise AgentError(
             f"agent {folder} was trained for observation space {json.dumps(info.get('observation_space'))} "

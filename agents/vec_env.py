@@ -26,7 +26,16 @@ def worker_env(stage: str, mode: str, small: bool, overrides: dict[str, Any]):
     return make_env(stage, mode=mode, small=small, overrides=overrides or None)
 
 
-def _env_factory(stage: str, mode: str, small: bool, overrides: dict[str, Any], seed: int):
+def _labelled(env, hazard_labels: bool):
+    """The env, with the auxiliary head's training labels when asked (agents/aux_hazard.py)."""
+    if not hazard_labels:
+        return env
+    from .aux_hazard import HazardLabels
+
+    return HazardLabels(env)
+
+
+def _env_factory(stage: str, mode: str, small: bool, overrides: dict[str, Any], seed: int, hazard_labels: bool = False):
     def make():
         # A SIGTERM to the whole process group (systemd, a closing terminal) must leave
         # the workers running until the trainer has saved; it then kills them itself.
@@ -34,28 +43,31 @@ def _env_factory(stage: str, mode: str, small: bool, overrides: dict[str, Any], 
             signal.signal(signal.SIGTERM, signal.SIG_IGN)
         except ValueError:
             pass
-        env = worker_env(stage, mode, small, overrides)
+        env = _labelled(worker_env(stage, mode, small, overrides), hazard_labels)
         env.reset(seed=seed)
         return env
 
     return make
 
 
-def make_vec_env(spec: TrainSpec, stage: str, n_envs: int, normalize_reward: bool = False, gamma: float = 0.99):
+def make_vec_env(spec: TrainSpec, stage: str, n_envs: int, normalize_reward: bool = False, gamma: float = 0.99,
+                 hazard_labels: bool = False):
     """The training envs: ``n_envs`` workers (subprocesses when > 1), monitored, and with
     ``normalize_reward`` wrapped in VecNormalize on rewards only (the learner sees
-    scaled rewards; the callback logs the original ones)."""
+    scaled rewards; the callback logs the original ones). ``hazard_labels`` adds the
+    auxiliary head's ``obs["hazard"]`` (agents/aux_hazard.py)."""
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor, VecNormalize
 
     ov = {"new_map_every": spec.new_map_every, **spec.overrides}
-    fns = [_env_factory(stage, spec.mode, spec.small, ov, spec.seed + 1000 * i) for i in range(n_envs)]
+    fns = [_env_factory(stage, spec.mode, spec.small, ov, spec.seed + 1000 * i, hazard_labels) for i in range(n_envs)]
     if n_envs > 1:
         vec = SubprocVecEnv(fns, start_method="forkserver")
     else:
         # in-process env keeps Ctrl-C for the trainer: don't ignore SIGINT here
         from lunar_demo.curricula import make_env
 
-        vec = DummyVecEnv([lambda: make_env(stage, mode=spec.mode, small=spec.small, overrides=ov)])
+        vec = DummyVecEnv([lambda: _labelled(make_env(stage, mode=spec.mode, small=spec.small, overrides=ov),
+                                             hazard_labels)])
     vec = VecMonitor(vec)
     vec.seed(spec.seed)
     if normalize_reward:

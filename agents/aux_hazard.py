@@ -1,0 +1,164 @@
+"""An auxiliary hazard head for PPO (issue 10's ablation; beyond the paper, training only).
+
+The diagnosis behind it: a linear probe on a trained policy's frozen features predicts
+"steep ground 2–4 m ahead" with AUC 0.90, yet the policy still drives into crater walls.
+This option makes the hazard explicit in the actor's own latent layer, the one its
+action logits are read from.
+
+* :class:`HazardLabels` wraps a training env and adds ``obs["hazard"]``: for each of the
+  ``local`` planner's candidate headings (±60° every 5°: 25), 1 when the rover-wide
+  corridor ``lookahead_m`` (3 m) along it crosses ground steeper than 15° on the true
+  map (or leaves the map), else 0. The labels come from the privileged map, so they
+  exist only in training; no extractor reads them, and a saved agent's observation
+  space leaves them out (:func:`agent_space`), so it acts on the paper's sensors alone.
+* :class:`HazardAuxMixin` gives PPO an auxiliary phase after each update, as Phasic
+  Policy Gradient does (Cobbe et al. 2021): a linear head on the actor's latent layer
+  learns the labels (binary cross-entropy, weight ``aux_hazard``), while a KL term to the
+  policy as it was before the phase (weight :data:`CLONE_WEIGHT`) keeps the actions
+  where PPO left them. The head and its optimizer are checkpointed for ``--resume`` and
+  never shipped (``policy.pt`` holds the policy only).
+
+``--hp aux_hazard=1`` turns it on; 0 (every preset's value) is PPO unchanged.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+#: The observation key of the labels; training envs only.
+HAZARD_KEY = "hazard"
+#: [-] weight of the KL(before ‖ after) term that keeps the policy's actions in the aux phase (PPG's β_clone).
+CLONE_WEIGHT = 1.0
+
+
+def agent_space(space: gym.Space) -> gym.Space:
+    """The observation space an agent acts on: ``space`` without the training-only labels."""
+    if isinstance(space, gym.spaces.Dict) and HAZARD_KEY in space.spaces:
+        return gym.spaces.Dict({k: v for k, v in space.spaces.items() if k != HAZARD_KEY})
+    return space
+
+
+def n_labels(cfg: Any = None) -> int:
+    """How many candidate headings (labels) the local planner's fan has (default planner: 25)."""
+    from .baselines import LocalPlannerConfig
+
+    cfg = cfg or LocalPlannerConfig()
+    return 2 * int(math.floor(cfg.fan_deg / cfg.step_deg + 1e-9)) + 1
+
+
+class HazardLabels(gym.Wrapper):
+    """Adds ``obs["hazard"]`` (float32, one 0/1 per candidate heading, left to right as the
+    planner's offsets run: −60° … +60°) from the true map around the rover."""
+
+    def __init__(self, env: gym.Env, cfg: Any = None) -> None:
+        from .baselines import LocalPlannerConfig
+
+        super().__init__(env)
+        self.cfg = cfg or LocalPlannerConfig()
+        box = gym.spaces.Box(0.0, 1.0, (n_labels(self.cfg),), dtype=np.float32)
+        self.observation_space = gym.spaces.Dict({**env.observation_space.spaces, HAZARD_KEY: box})
+
+    def labels(self) -> np.ndarray:
+        from .baselines import local_decision
+
+        d = local_decision(self.env, self.cfg)
+        return (~(d.max_slope_deg <= self.cfg.max_slope_deg)).astype(np.float32)  # inf (off the map) is a hazard
+
+    def reset(self, **kwargs: Any):
+        obs, info = self.env.reset(**kwargs)
+        return {**obs, HAZARD_KEY: self.labels()}, info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return {**obs, HAZARD_KEY: self.labels()}, reward, terminated, truncated, info
+
+
+class HazardAuxMixin:
+    """The auxiliary phase for an SB3 PPO subclass (``class X(HazardAuxMixin, PPO)``).
+
+    ``aux_hazard`` > 0 with ``obs["hazard"]`` in the observation space builds the head;
+    otherwise the class is PPO unchanged (and loads every checkpoint saved before).
+    """
+
+    aux_hazard: float = 0.0
+    aux_head = None
+    aux_optimizer = None
+
+    def _setup_model(self) -> None:
+        super()._setup_model()
+        self.aux_head = self.aux_optimizer = None
+        space = self.observation_space
+        if not (self.aux_hazard > 0 and isinstance(space, gym.spaces.Dict) and HAZARD_KEY in space.spaces):
+            return
+        import torch as th
+
+        p = self.policy
+        self.aux_head = th.nn.Linear(p.mlp_extractor.latent_dim_pi, space[HAZARD_KEY].shape[0]).to(self.device)
+        params = {id(x): x for m in (p.pi_features_extractor, p.mlp_extractor.policy_net, p.action_net, self.aux_head)
+                  for x in m.parameters()}
+        lr = self.lr_schedule(1.0) * float(getattr(p, "actor_lr_scale", 1.0))
+        self.aux_optimizer = th.optim.Adam(list(params.values()), lr=lr)
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        names, other = super()._get_torch_save_params()
+        if self.aux_head is not None:
+            names = [*names, "aux_head", "aux_optimizer"]
+        return names, other
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "aux_head", "aux_optimizer"]
+
+    def train(self) -> None:
+        super().train()
+        if self.aux_head is not None:
+            self.aux_phase()
+
+    def _actor(self, obs):
+        """(action logits, aux logits) of the actor for a batch of observations."""
+        p = self.policy
+        latent = p.mlp_extractor.forward_actor(p.extract_features(obs, p.pi_features_extractor))
+        return p.action_net(latent), self.aux_head(latent)
+
+    def aux_phase(self) -> dict[str, float]:
+        """One pass over the rollout in minibatches: the head learns the labels, the policy
+        is held to its pre-phase actions. Returns (and logs) the phase's mean figures."""
+        import torch as th
+        import torch.nn.functional as F
+
+        buf = self.rollout_buffer
+        n = buf.buffer_size * buf.n_envs
+        if not buf.generator_ready:
+            next(buf.get(n))  # flattens the buffer's arrays in place
+        self.policy.set_training_mode(False)
+        with th.no_grad():
+            old = th.cat([F.log_softmax(self._actor(buf._get_samples(idx).observations)[0], -1)
+                          for idx in np.array_split(np.arange(n), max(1, n // 512))])
+        self.policy.set_training_mode(True)
+        sums = {"bce": 0.0, "kl": 0.0, "acc": 0.0, "positive": 0.0}
+        batches = 0
+        for idx in np.array_split(np.random.permutation(n), max(1, n // self.batch_size)):
+            obs = buf._get_samples(idx).observations
+            logits, aux = self._actor(obs)
+            target = obs[HAZARD_KEY]
+            bce = F.binary_cross_entropy_with_logits(aux, target)
+            old_b = old[th.as_tensor(idx, device=old.device)]
+            kl = (old_b.exp() * (old_b - F.log_softmax(logits, -1))).sum(-1).mean()
+            loss = self.aux_hazard * bce + CLONE_WEIGHT * kl
+            self.aux_optimizer.zero_grad()
+            loss.backward()
+            th.nn.utils.clip_grad_norm_([x for g in self.aux_optimizer.param_groups for x in g["params"]],
+                                        self.max_grad_norm)
+            self.aux_optimizer.step()
+            sums["bce"] += bce.item()
+            sums["kl"] += kl.item()
+            sums["acc"] += float(((aux > 0).float() == target).float().mean())
+            sums["positive"] += float(target.mean())
+            batches += 1
+        out = {k: v / max(batches, 1) for k, v in sums.items()}
+        for k, v in out.items():
+            self.logger.record(f"aux_hazard/{k}", v)
+        return out

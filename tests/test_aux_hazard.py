@@ -1,0 +1,93 @@
+"""The auxiliary hazard head (agents/aux_hazard.py): its labels, its phase, and what ships."""
+
+from __future__ import annotations
+
+import json
+import threading
+
+import numpy as np
+import pytest
+import torch as th
+
+from lunar_demo.agents.algos import ALGO_CLASSES, make_model, preset
+from lunar_demo.agents.aux_hazard import HAZARD_KEY, HazardLabels, agent_space, n_labels
+from lunar_demo.agents.store import load_policy
+from lunar_demo.agents.train import TrainSpec, train
+from lunar_demo.curricula import make_env as stage_env
+from lunar_env.config import ConfigError
+from lunar_env.settings import check_hyper
+from lunar_env.terrain import flat
+
+from .conftest import make_env
+from .test_agents import _spec
+from .test_baselines import crater_map
+
+
+def _labels_at(hm, start, goal):
+    env = HazardLabels(make_env(hm, mode="kinematic"))
+    try:
+        obs, _ = env.reset(seed=0, options={"start": start, "goal": goal})
+        assert env.observation_space[HAZARD_KEY].contains(obs[HAZARD_KEY])
+        return obs[HAZARD_KEY]
+    finally:
+        env.close()
+
+
+def test_labels_mark_the_headings_that_cross_a_crater_and_only_those():
+    assert n_labels() == 25  # the local planner's fan: ±60° every 5°
+    assert not _labels_at(flat(40.0, 0.25), (0.0, 0.0, 0.0), (16.0, 0.0)).any()
+    # the crater (5 m wide) starts 5.5 m ahead: straight on, its rim is within 3 m only from 3 m off
+    near = _labels_at(crater_map(), (3.0, 0.0, 0.0), (16.0, 0.0))
+    assert near[12] == 1.0  # straight ahead crosses the wall
+    assert near[0] == 0.0 and near[-1] == 0.0  # ±60° pass beside it
+    assert _labels_at(crater_map(), (3.0, 0.0, np.pi), (-16.0, 0.0)).sum() == 0  # facing away
+
+
+def test_the_aux_phase_learns_the_labels_and_keeps_the_policy():
+    env = HazardLabels(stage_env("hazards", small=True))
+    cfg = preset("ppo", "fast", n_envs=1, n_steps=256, network="light", aux_hazard=1.0)
+    model = make_model("ppo", cfg, env, seed=0, device="cpu")
+    model.learn(256)  # one rollout and one update, its aux phase included
+    assert model.aux_head is not None
+    first = model.aux_phase()
+    assert 0.0 < first["positive"] < 1.0  # the hazards course has blocked and open headings
+    for _ in range(15):
+        last = model.aux_phase()
+    assert last["bce"] < 0.8 * first["bce"]
+    assert last["kl"] < 0.05  # each phase is held to the policy it started from
+
+
+def test_a_run_with_the_head_ships_a_policy_for_the_plain_sensors_and_resumes(tmp_path):
+    stop = threading.Event()
+    spec = _spec(tmp_path, "a", timesteps=512, hyper={"aux_hazard": 1.0})
+    train(spec, progress=lambda d: stop.set() if d["timesteps"] >= 256 else None, stop=stop)
+    saved = ALGO_CLASSES["ppo"].load(tmp_path / "a" / "checkpoint" / "model.zip", device="cpu")
+    assert saved.aux_hazard == 1.0 and saved.aux_head is not None
+    assert saved.aux_optimizer.state_dict()["state"]  # Adam's moments came back with it
+    fresh = make_model("ppo", preset("ppo", "fast", n_envs=1, aux_hazard=1.0), HazardLabels(stage_env("scene1", small=True)),
+                       seed=3, device="cpu")
+    assert not th.equal(saved.aux_head.weight, fresh.aux_head.weight)  # the head trained and was checkpointed
+    s = train(TrainSpec(out=str(tmp_path / "a")), resume=True)
+    assert s["done"] and s["timesteps"] >= 512
+    info = json.loads((tmp_path / "a" / "agent.json").read_text())
+    assert HAZARD_KEY not in info["observation_space"]
+    assert not any(k.startswith("aux") for k in th.load(tmp_path / "a" / "policy.pt"))
+    plain = stage_env("scene1", small=True)
+    agent = load_policy(tmp_path / "a", plain.observation_space, plain.action_space)
+    obs, _ = plain.reset(seed=1)
+    assert 0 <= agent.act(obs, plain) < plain.action_space.n  # acts on the paper's sensors alone
+    assert agent_space(HazardLabels(plain).observation_space) == plain.observation_space
+
+
+def test_an_agent_without_the_head_seeds_a_run_with_it(tmp_path):
+    train(_spec(tmp_path, "p", timesteps=64))
+    s = train(_spec(tmp_path, "c", timesteps=256, init=str(tmp_path / "p"), hyper={"aux_hazard": 0.5}))
+    assert s["done"]
+    parent = th.load(tmp_path / "p" / "policy.pt")
+    child = th.load(tmp_path / "c" / "policy.pt")
+    assert parent.keys() == child.keys()
+
+
+def test_the_settings_table_refuses_a_negative_weight():
+    with pytest.raises(ConfigError, match="aux_hazard"):
+        check_hyper("ppo", {"aux_hazard": -1.0})
