@@ -15,7 +15,9 @@ action logits are read from.
   Policy Gradient does (Cobbe et al. 2021): a linear head on the actor's latent layer
   learns the labels (binary cross-entropy, weight ``aux_hazard``), while a KL term to the
   policy as it was before the phase (weight :data:`CLONE_WEIGHT`) keeps the actions
-  where PPO left them. The head and its optimizer are checkpointed for ``--resume`` and
+  where PPO left them, and, when actor and critic share the extractor, a squared-error
+  term keeps the critic's values (a first version without it let the shared CNN drift
+  and training success fell from 67 % to 16 % in 30k steps; README, ablations). The head and its optimizer are checkpointed for ``--resume`` and
   never shipped (``policy.pt`` holds the policy only).
 
 ``--hp aux_hazard=1`` turns it on; 0 (every preset's value) is PPO unchanged.
@@ -33,6 +35,9 @@ import numpy as np
 HAZARD_KEY = "hazard"
 #: [-] weight of the KL(before ‖ after) term that keeps the policy's actions in the aux phase (PPG's β_clone).
 CLONE_WEIGHT = 1.0
+#: [-] the head's learning rate over the actor's: at the actor's rate and one pass per rollout,
+#: a first version's head stayed at the labels' base rate (cross-entropy 0.24 against 0.23) for 17k steps.
+HEAD_LR_SCALE = 10.0
 
 
 def agent_space(space: gym.Space) -> gym.Space:
@@ -77,6 +82,19 @@ class HazardLabels(gym.Wrapper):
         return {**obs, HAZARD_KEY: self.labels()}, reward, terminated, truncated, info
 
 
+def auc(scores, labels) -> float:
+    """Area under the ROC curve of ``scores`` for 0/1 ``labels`` (rank statistic; nan with one class)."""
+    import torch as th
+
+    pos = labels > 0.5
+    n_pos, n_neg = int(pos.sum()), int((~pos).sum())
+    if not n_pos or not n_neg:
+        return float("nan")
+    ranks = th.empty_like(scores, dtype=th.float64)
+    ranks[scores.argsort()] = th.arange(1, len(scores) + 1, dtype=th.float64, device=scores.device)
+    return float((ranks[pos].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
+
+
 class HazardAuxMixin:
     """The auxiliary phase for an SB3 PPO subclass (``class X(HazardAuxMixin, PPO)``).
 
@@ -98,10 +116,12 @@ class HazardAuxMixin:
 
         p = self.policy
         self.aux_head = th.nn.Linear(p.mlp_extractor.latent_dim_pi, space[HAZARD_KEY].shape[0]).to(self.device)
-        params = {id(x): x for m in (p.pi_features_extractor, p.mlp_extractor.policy_net, p.action_net, self.aux_head)
+        held = (p.mlp_extractor.value_net, p.value_net) if p.share_features_extractor else ()
+        params = {id(x): x for m in (p.pi_features_extractor, p.mlp_extractor.policy_net, p.action_net, *held)
                   for x in m.parameters()}
         lr = self.lr_schedule(1.0) * float(getattr(p, "actor_lr_scale", 1.0))
-        self.aux_optimizer = th.optim.Adam(list(params.values()), lr=lr)
+        self.aux_optimizer = th.optim.Adam([{"params": list(params.values()), "lr": lr},
+                                            {"params": list(self.aux_head.parameters()), "lr": lr * HEAD_LR_SCALE}])
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         names, other = super()._get_torch_save_params()
@@ -117,15 +137,40 @@ class HazardAuxMixin:
         if self.aux_head is not None:
             self.aux_phase()
 
-    def _actor(self, obs):
-        """(action logits, aux logits) of the actor for a batch of observations."""
+    def _heads(self, obs):
+        """(action logits, aux logits, values or None) for a batch; values only when the
+        actor and critic share the extractor, the case where the phase can move the critic."""
         p = self.policy
-        latent = p.mlp_extractor.forward_actor(p.extract_features(obs, p.pi_features_extractor))
-        return p.action_net(latent), self.aux_head(latent)
+        if p.share_features_extractor:
+            features = p.extract_features(obs, p.features_extractor)
+            values = p.value_net(p.mlp_extractor.forward_critic(features))
+        else:
+            features, values = p.extract_features(obs, p.pi_features_extractor), None
+        latent = p.mlp_extractor.forward_actor(features)
+        return p.action_net(latent), self.aux_head(latent), values
+
+    def _snapshot(self, buf, n: int):
+        """The policy's log-probabilities, values and aux logits over the whole buffer, without gradients."""
+        import torch as th
+        import torch.nn.functional as F
+
+        logp, vals, auxs = [], [], []
+        self.policy.set_training_mode(False)
+        with th.no_grad():
+            for idx in np.array_split(np.arange(n), max(1, n // 512)):
+                logits, aux, v = self._heads(buf._get_samples(idx).observations)
+                logp.append(F.log_softmax(logits, -1))
+                auxs.append(aux)
+                vals.append(v.flatten() if v is not None else th.zeros(len(idx), device=logits.device))
+        self.policy.set_training_mode(True)
+        return th.cat(logp), th.cat(vals), th.cat(auxs)
 
     def aux_phase(self) -> dict[str, float]:
-        """One pass over the rollout in minibatches: the head learns the labels, the policy
-        is held to its pre-phase actions. Returns (and logs) the phase's mean figures."""
+        """``n_epochs`` passes over the rollout in minibatches: the head learns the labels while the
+        policy is held to its pre-phase actions (KL) and, with a shared extractor, the critic
+        to its pre-phase values (squared error over their variance). Returns and logs the
+        phase's means, the head's AUC over the buffer after the phase, and the drift the phase
+        left: KL and relative value change over the buffer."""
         import torch as th
         import torch.nn.functional as F
 
@@ -133,32 +178,50 @@ class HazardAuxMixin:
         n = buf.buffer_size * buf.n_envs
         if not buf.generator_ready:
             next(buf.get(n))  # flattens the buffer's arrays in place
-        self.policy.set_training_mode(False)
-        with th.no_grad():
-            old = th.cat([F.log_softmax(self._actor(buf._get_samples(idx).observations)[0], -1)
-                          for idx in np.array_split(np.arange(n), max(1, n // 512))])
-        self.policy.set_training_mode(True)
-        sums = {"bce": 0.0, "kl": 0.0, "acc": 0.0, "positive": 0.0}
+        old, old_v, _ = self._snapshot(buf, n)
+        v_scale = float(old_v.var()) + 1e-8
+        sums = {"bce": 0.0, "positive": 0.0}
         batches = 0
-        for idx in np.array_split(np.random.permutation(n), max(1, n // self.batch_size)):
+        order = [idx for _ in range(self.n_epochs)  # as many passes as PPO's own update makes
+                 for idx in np.array_split(np.random.permutation(n), max(1, n // self.batch_size))]
+        for idx in order:
             obs = buf._get_samples(idx).observations
-            logits, aux = self._actor(obs)
+            logits, aux, values = self._heads(obs)
             target = obs[HAZARD_KEY]
+            at = th.as_tensor(idx, device=old.device)
             bce = F.binary_cross_entropy_with_logits(aux, target)
-            old_b = old[th.as_tensor(idx, device=old.device)]
-            kl = (old_b.exp() * (old_b - F.log_softmax(logits, -1))).sum(-1).mean()
+            kl = (old[at].exp() * (old[at] - F.log_softmax(logits, -1))).sum(-1).mean()
             loss = self.aux_hazard * bce + CLONE_WEIGHT * kl
+            if values is not None:
+                loss = loss + CLONE_WEIGHT * F.mse_loss(values.flatten(), old_v[at]) / v_scale
             self.aux_optimizer.zero_grad()
             loss.backward()
             th.nn.utils.clip_grad_norm_([x for g in self.aux_optimizer.param_groups for x in g["params"]],
                                         self.max_grad_norm)
             self.aux_optimizer.step()
             sums["bce"] += bce.item()
-            sums["kl"] += kl.item()
-            sums["acc"] += float(((aux > 0).float() == target).float().mean())
             sums["positive"] += float(target.mean())
             batches += 1
         out = {k: v / max(batches, 1) for k, v in sums.items()}
+        new, new_v, aux_all = self._snapshot(buf, n)
+        labels = th.as_tensor(buf.observations[HAZARD_KEY].reshape(n, -1), device=aux_all.device)
+        out["auc"] = auc(aux_all.flatten(), labels.flatten())
+        out["kl"] = float((old.exp() * (old - new)).sum(-1).mean())
+        out["value_drift"] = float(((new_v - old_v) ** 2).mean()) / v_scale
         for k, v in out.items():
             self.logger.record(f"aux_hazard/{k}", v)
+        self._log_phase(out)
         return out
+
+    def _log_phase(self, out: dict[str, float]) -> None:
+        """One row per phase in the run folder's ``aux_hazard.csv`` (TensorBoard is optional)."""
+        if not self.tensorboard_log:
+            return
+        from pathlib import Path
+
+        path = Path(self.tensorboard_log).parent / "aux_hazard.csv"
+        head = not path.exists()
+        with path.open("a") as f:
+            if head:
+                f.write("timesteps," + ",".join(out) + "\n")
+            f.write(f"{self.num_timesteps}," + ",".join(f"{v:.6g}" for v in out.values()) + "\n")

@@ -10,7 +10,7 @@ import pytest
 import torch as th
 
 from lunar_demo.agents.algos import ALGO_CLASSES, make_model, preset
-from lunar_demo.agents.aux_hazard import HAZARD_KEY, HazardLabels, agent_space, n_labels
+from lunar_demo.agents.aux_hazard import HAZARD_KEY, HazardLabels, agent_space, auc, n_labels
 from lunar_demo.agents.store import load_policy
 from lunar_demo.agents.train import TrainSpec, train
 from lunar_demo.curricula import make_env as stage_env
@@ -43,18 +43,29 @@ def test_labels_mark_the_headings_that_cross_a_crater_and_only_those():
     assert _labels_at(crater_map(), (3.0, 0.0, np.pi), (-16.0, 0.0)).sum() == 0  # facing away
 
 
-def test_the_aux_phase_learns_the_labels_and_keeps_the_policy():
+def test_the_aux_phase_learns_the_labels_and_keeps_the_policy(tmp_path):
     env = HazardLabels(stage_env("hazards", small=True))
     cfg = preset("ppo", "fast", n_envs=1, n_steps=256, network="light", aux_hazard=1.0)
-    model = make_model("ppo", cfg, env, seed=0, device="cpu")
+    model = make_model("ppo", cfg, env, seed=0, device="cpu", tensorboard_log=str(tmp_path / "tb"))
     model.learn(256)  # one rollout and one update, its aux phase included
     assert model.aux_head is not None
     first = model.aux_phase()
     assert 0.0 < first["positive"] < 1.0  # the hazards course has blocked and open headings
     for _ in range(15):
         last = model.aux_phase()
-    assert last["bce"] < 0.8 * first["bce"]
+    assert last["bce"] < 0.9 * first["bce"]
+    assert last["auc"] > max(0.65, first["auc"] + 0.05)  # it ranks blocked headings above open ones
     assert last["kl"] < 0.05  # each phase is held to the policy it started from
+    rows = (tmp_path / "aux_hazard.csv").read_text().splitlines()
+    assert rows[0].split(",") == ["timesteps", "bce", "positive", "auc", "kl", "value_drift"] and len(rows) == 18
+
+
+def test_auc_is_the_rank_statistic():
+    labels = th.tensor([0.0, 0.0, 1.0, 1.0])
+    assert auc(th.tensor([0.1, 0.2, 0.3, 0.4]), labels) == 1.0
+    assert auc(th.tensor([0.4, 0.3, 0.2, 0.1]), labels) == 0.0
+    assert auc(th.tensor([0.1, 0.3, 0.2, 0.4]), labels) == 0.75
+    assert np.isnan(auc(th.tensor([0.1, 0.2]), th.tensor([1.0, 1.0])))
 
 
 def test_a_run_with_the_head_ships_a_policy_for_the_plain_sensors_and_resumes(tmp_path):
