@@ -140,12 +140,13 @@ class HazardAuxMixin:
     def _heads(self, obs):
         """(action logits, aux logits, values or None) for a batch; values only when the
         actor and critic share the extractor, the case where the phase can move the critic."""
+        from stable_baselines3.common.preprocessing import preprocess_obs
+
         p = self.policy
+        features = p.pi_features_extractor(preprocess_obs(obs, p.observation_space, normalize_images=p.normalize_images))
+        values = None
         if p.share_features_extractor:
-            features = p.extract_features(obs, p.features_extractor)
             values = p.value_net(p.mlp_extractor.forward_critic(features))
-        else:
-            features, values = p.extract_features(obs, p.pi_features_extractor), None
         latent = p.mlp_extractor.forward_actor(features)
         return p.action_net(latent), self.aux_head(latent), values
 

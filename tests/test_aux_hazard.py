@@ -43,9 +43,10 @@ def test_labels_mark_the_headings_that_cross_a_crater_and_only_those():
     assert _labels_at(crater_map(), (3.0, 0.0, np.pi), (-16.0, 0.0)).sum() == 0  # facing away
 
 
-def test_the_aux_phase_learns_the_labels_and_keeps_the_policy(tmp_path):
+@pytest.mark.parametrize("separate", [False, True], ids=["shared", "separate"])
+def test_the_aux_phase_learns_the_labels_and_keeps_the_policy(tmp_path, separate):
     env = HazardLabels(stage_env("hazards", small=True))
-    cfg = preset("ppo", "fast", n_envs=1, n_steps=256, network="light", aux_hazard=1.0)
+    cfg = preset("ppo", "fast", n_envs=1, n_steps=256, network="light", aux_hazard=1.0, separate_networks=separate)
     model = make_model("ppo", cfg, env, seed=0, device="cpu", tensorboard_log=str(tmp_path / "tb"))
     model.learn(256)  # one rollout and one update, its aux phase included
     assert model.aux_head is not None
@@ -56,6 +57,7 @@ def test_the_aux_phase_learns_the_labels_and_keeps_the_policy(tmp_path):
     assert last["bce"] < 0.9 * first["bce"]
     assert last["auc"] > max(0.65, first["auc"] + 0.05)  # it ranks blocked headings above open ones
     assert last["kl"] < 0.05  # each phase is held to the policy it started from
+    assert (last["value_drift"] == 0.0) is separate  # the critic moves only through a shared extractor
     rows = (tmp_path / "aux_hazard.csv").read_text().splitlines()
     assert rows[0].split(",") == ["timesteps", "bce", "positive", "auc", "kl", "value_drift"] and len(rows) == 18
 
