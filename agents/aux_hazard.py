@@ -16,9 +16,10 @@ action logits are read from.
   learns the labels (binary cross-entropy, weight ``aux_hazard``), while a KL term to the
   policy as it was before the phase (weight :data:`CLONE_WEIGHT`) keeps the actions
   where PPO left them, and, when actor and critic share the extractor, a squared-error
-  term keeps the critic's values (a first version without it let the shared CNN drift
-  and training success fell from 67 % to 16 % in 30k steps; README, ablations). The head and its optimizer are checkpointed for ``--resume`` and
-  never shipped (``policy.pt`` holds the policy only).
+  term keeps the critic's values. (A first version, one pass at the actor's rate and the
+  critic not held, never learnt the labels and cut training success from 67 % to 16 % in
+  30k steps; README, ablations.) The head and its optimizer are checkpointed for
+  ``--resume`` and never shipped (``policy.pt`` holds the policy only).
 
 ``--hp aux_hazard=1`` turns it on; 0 (every preset's value) is PPO unchanged.
 """
