@@ -261,11 +261,13 @@ class LabPage:
         tries = 0
         while True:
             tab = self.page.get_by_role("tab", name=name, exact=True)
-            # A forced click lands on whatever is on top at the tab's centre (a toast that
-            # arrived late); every other try dispatches the click to the tab element itself.
-            tab.click(force=True) if tries % 2 == 0 else tab.dispatch_event("click")
-            tries += 1
+            forced, tries = tries % 2 == 0, tries + 1
             try:
+                # A forced click lands on whatever is on top at the tab's centre (a toast that
+                # arrived late), and fails outright while the panel is still laid out off-screen
+                # (seen in CI on a fresh 1024×700 visitor page); every other try dispatches the
+                # click to the tab element itself, wherever it is.
+                tab.click(force=True, timeout=10_000) if forced else tab.dispatch_event("click")
                 self.page.get_by_role("tab", name=name, exact=True, selected=True).wait_for(timeout=10_000)
                 return
             except Exception:  # noqa: BLE001 - a click lost while the page was busy drawing: again
