@@ -4,9 +4,11 @@ report and for a viewer, while a sweep runs)."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import socket
+import time
 from pathlib import Path
 from typing import Any
 
@@ -14,14 +16,54 @@ from .sweep_spec import METRICS, SweepError, SweepSpec, fingerprint, sweep_comma
 
 
 def open_storage(url: str):
+    """The storage behind ``url``; for SQLite, an RDBStorage that waits for the file's lock.
+
+    Opening a new SQLite storage creates its tables, and Optuna checks for each table and
+    then creates it: two processes opening one new file at once (a sweep and a viewer
+    polling it, two sweeps) can both find a table missing, and the second then fails with
+    "table ... already exists". The creation is therefore serialised by an advisory lock
+    on the file (``flock``, which SQLite's own POSIX locks do not touch), and a process
+    that opens the file without this function still only costs a retry."""
     import optuna
 
-    if url.startswith("sqlite:///"):
-        path = Path(url[len("sqlite:///"):])
-        path.parent.mkdir(parents=True, exist_ok=True)
-        # A viewer may read while the driver writes: wait for SQLite's lock instead of failing.
-        return optuna.storages.RDBStorage(url, engine_kwargs={"connect_args": {"timeout": 30}})
-    return url
+    if not url.startswith("sqlite:///"):
+        return url
+    path = Path(url[len("sqlite:///"):])
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with _creation_lock(path):
+        for attempt in range(STORAGE_TRIES):
+            try:
+                # A viewer may read while the driver writes: wait for SQLite's lock instead of failing.
+                return optuna.storages.RDBStorage(url, engine_kwargs={"connect_args": {"timeout": 30}})
+            except Exception as e:  # noqa: BLE001 - SQLAlchemy's OperationalError or Optuna's wrapper of it
+                if attempt == STORAGE_TRIES - 1 or not _creation_race(e):
+                    raise
+                time.sleep(0.2 * (attempt + 1))
+    raise AssertionError("unreachable")
+
+
+STORAGE_TRIES = 5
+
+
+def _creation_race(e: BaseException) -> bool:
+    """Whether ``e`` is what a concurrent creation of the same tables raises."""
+    text = f"{e} {e.__cause__ or ''}".lower()
+    return "already exists" in text or "unique constraint" in text or "database is locked" in text
+
+
+@contextlib.contextmanager
+def _creation_lock(path: Path):
+    try:
+        import fcntl
+    except ImportError:  # not POSIX: the retries alone
+        yield
+        return
+    with open(path, "ab") as fh:  # an empty file is an empty SQLite database
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
 
 
 def _grid_sampler_class():

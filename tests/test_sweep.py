@@ -16,6 +16,7 @@ import optuna
 import pytest
 from typer.testing import CliRunner
 
+from lunar_demo.agents.study import open_storage
 from lunar_demo.agents.sweep import (TRIAL_KEYS, Range, SweepSpec, list_studies, pareto_front, read_trials, run_sweep,
                           summarize)
 from lunar_demo.app.cli import app
@@ -93,6 +94,32 @@ def test_a_finished_sweep_runs_nothing_again(grid_run):
     assert len(optuna.load_study(study_name=out["study"], storage=out["storage"]).trials) == 2
 
 
+def _open_at(url: str, start: float, plain: bool) -> str:
+    while time.time() < start:  # every process opens the new file at the same moment
+        time.sleep(0.001)
+    try:
+        storage = optuna.storages.RDBStorage(url) if plain else open_storage(url)
+        optuna.create_study(storage=storage, study_name="s", load_if_exists=True)
+        return "ok"
+    except Exception as e:  # noqa: BLE001 - reported to the test
+        return f"{type(e).__name__}: {e}".splitlines()[0]
+
+
+def test_processes_opening_one_new_storage_at_once_all_get_it(tmp_path):
+    """A sweep and a viewer polling its file (or two sweeps) may create one SQLite storage at
+    once; Optuna's table creation races (CI once failed on "table ... already exists")."""
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("spawn")
+    with ctx.Pool(6) as pool:
+        for i in range(3):
+            url = f"sqlite:///{tmp_path / f'new{i}' / 'sweeps.db'}"
+            start = time.time() + 1.0
+            got = pool.starmap(_open_at, [(url, start, False)] * 6)
+            assert got == ["ok"] * 6, got
+            assert [s.study_name for s in optuna.get_all_study_summaries(url)] == ["s"]
+
+
 @pytest.mark.slow
 def test_an_interrupted_sweep_resumes_and_runs_only_what_is_missing(tmp_path):
     storage = f"sqlite:///{tmp_path / 'runs' / 'sweeps.db'}"
@@ -105,7 +132,7 @@ def test_an_interrupted_sweep_resumes_and_runs_only_what_is_missing(tmp_path):
         while time.monotonic() < deadline:  # Ctrl-C once the first trial is done and the second runs
             time.sleep(0.5)
             try:
-                states = [t.state.name for t in optuna.load_study(study_name="s", storage=storage).trials]
+                states = [t.state.name for t in optuna.load_study(study_name="s", storage=open_storage(storage)).trials]
             except Exception:  # noqa: BLE001 - the study is not made yet
                 continue
             if states.count("COMPLETE") == 1 and "RUNNING" in states:
