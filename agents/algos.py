@@ -52,6 +52,9 @@ class PPOPreset:
     # An auxiliary head on the actor's latent layer learns, from the true map, which
     # headings are blocked 3 m ahead (agents/aux_hazard.py); 0 turns it off.
     aux_hazard: float = 0.0  # [-] weight of the head's cross-entropy in the auxiliary phase
+    # Potential-based reward shaping from the true map: facing steep ground within 3 m
+    # costs, turning away pays (agents/aux_hazard.py, HazardLabels); 0 turns it off.
+    hazard_shaping: float = 0.0  # [-] weight of the potential Φ = −w·(hazard straight ahead, 0–1)
 
 
 @dataclass(frozen=True)

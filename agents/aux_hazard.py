@@ -57,30 +57,76 @@ def n_labels(cfg: Any = None) -> int:
 
 
 class HazardLabels(gym.Wrapper):
-    """Adds ``obs["hazard"]`` (float32, one 0/1 per candidate heading, left to right as the
-    planner's offsets run: −60° … +60°) from the true map around the rover."""
+    """Training-only hazard signals from the true map around the rover.
 
-    def __init__(self, env: gym.Env, cfg: Any = None) -> None:
+    * ``labels`` (the auxiliary head's): adds ``obs["hazard"]`` (float32, one 0/1 per
+      candidate heading, left to right as the planner's offsets run: −60° … +60°).
+    * ``shaping`` > 0: adds potential-based shaping (Ng, Harada & Russell 1999) to the
+      reward, F = γ·Φ(s′) − Φ(s) with Φ(s) = −shaping · :func:`hazard_ahead` (how steep
+      the corridor straight ahead is, 0 below 10°, 1 at 20° or off the map) and Φ = 0 at
+      an episode's end. Over an episode F sums to −Φ(s₀), a constant of the task, so it
+      leaves the optimal policy unchanged; what it changes is when the signal arrives:
+      turning towards a crater wall 3 m off costs at once, turning away from it pays at
+      once, instead of one attitude penalty 2 steps (0.4 m) after the wall is reached.
+      ``info["shaping"]`` holds F, so the episode log can record the env's own reward.
+    """
+
+    def __init__(self, env: gym.Env, cfg: Any = None, *, labels: bool = True, shaping: float = 0.0,
+                 gamma: float = 0.99) -> None:
         from .baselines import LocalPlannerConfig
 
         super().__init__(env)
         self.cfg = cfg or LocalPlannerConfig()
-        box = gym.spaces.Box(0.0, 1.0, (n_labels(self.cfg),), dtype=np.float32)
-        self.observation_space = gym.spaces.Dict({**env.observation_space.spaces, HAZARD_KEY: box})
+        self.with_labels = bool(labels)
+        self.shaping = float(shaping)
+        self.gamma = float(gamma)
+        self._ahead = 0.0
+        if self.with_labels:
+            box = gym.spaces.Box(0.0, 1.0, (n_labels(self.cfg),), dtype=np.float32)
+            self.observation_space = gym.spaces.Dict({**env.observation_space.spaces, HAZARD_KEY: box})
 
-    def labels(self) -> np.ndarray:
+    def _decision(self):
         from .baselines import local_decision
 
-        d = local_decision(self.env, self.cfg)
+        return local_decision(self.env, self.cfg)
+
+    def labels(self, decision=None) -> np.ndarray:
+        d = decision if decision is not None else self._decision()
         return (~(d.max_slope_deg <= self.cfg.max_slope_deg)).astype(np.float32)  # inf (off the map) is a hazard
+
+    def _observe(self, obs: dict, decision) -> dict:
+        return {**obs, HAZARD_KEY: self.labels(decision)} if self.with_labels else obs
 
     def reset(self, **kwargs: Any):
         obs, info = self.env.reset(**kwargs)
-        return {**obs, HAZARD_KEY: self.labels()}, info
+        d = self._decision()
+        self._ahead = hazard_ahead(d)
+        return self._observe(obs, d), info
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
-        return {**obs, HAZARD_KEY: self.labels()}, reward, terminated, truncated, info
+        d = self._decision()
+        if self.shaping > 0:
+            ahead = 0.0 if terminated else hazard_ahead(d)
+            f = self.shaping * (self._ahead - self.gamma * ahead)  # γΦ(s′) − Φ(s), Φ = −shaping·ahead
+            self._ahead = ahead
+            reward = float(reward) + f
+            info = {**info, "shaping": f}
+        return self._observe(obs, d), reward, terminated, truncated, info
+
+
+#: [deg] the corridor straight ahead counts as clear up to the first, fully hazardous from the
+#: second (the attitude limit θ_max): the planner's 15° threshold sits in between.
+SHAPING_RAMP_DEG = (10.0, 20.0)
+
+
+def hazard_ahead(decision) -> float:
+    """How hazardous the corridor straight ahead is, in [0, 1]: its steepest ground (within
+    the planner's 3 m) ramped over :data:`SHAPING_RAMP_DEG`; 1 when it leaves the map."""
+    ahead = int(np.argmin(np.abs(decision.offsets_rad)))
+    worst = float(decision.max_slope_deg[ahead])
+    lo, hi = SHAPING_RAMP_DEG
+    return 1.0 if not math.isfinite(worst) else float(min(max((worst - lo) / (hi - lo), 0.0), 1.0))
 
 
 def auc(scores, labels) -> float:

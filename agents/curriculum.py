@@ -73,7 +73,8 @@ class CurriculumCallback(BaseCallback):
         for i, (info, done) in enumerate(zip(infos, dones)):
             if "position" not in info:
                 continue
-            self.stats[i].add(info, float(rewards[i]))
+            # the env's own reward: the training-only shaping (agents/aux_hazard.py) taken out
+            self.stats[i].add(info, float(rewards[i]) - float(info.get("shaping", 0.0)))
             if done:
                 final = info  # SB3 puts the last step's info here (terminal obs aside)
                 rec = self.stats[i].finish(final)

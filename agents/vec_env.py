@@ -26,16 +26,18 @@ def worker_env(stage: str, mode: str, small: bool, overrides: dict[str, Any]):
     return make_env(stage, mode=mode, small=small, overrides=overrides or None)
 
 
-def _labelled(env, hazard_labels: bool):
-    """The env, with the auxiliary head's training labels when asked (agents/aux_hazard.py)."""
-    if not hazard_labels:
+def _labelled(env, hazard_labels: bool, hazard_shaping: float = 0.0, gamma: float = 0.99):
+    """The env, with the training-only hazard signals from the true map when asked: the
+    auxiliary head's labels and the shaping reward (agents/aux_hazard.py)."""
+    if not hazard_labels and not hazard_shaping:
         return env
     from .aux_hazard import HazardLabels
 
-    return HazardLabels(env)
+    return HazardLabels(env, labels=hazard_labels, shaping=hazard_shaping, gamma=gamma)
 
 
-def _env_factory(stage: str, mode: str, small: bool, overrides: dict[str, Any], seed: int, hazard_labels: bool = False):
+def _env_factory(stage: str, mode: str, small: bool, overrides: dict[str, Any], seed: int, hazard_labels: bool = False,
+                 hazard_shaping: float = 0.0, gamma: float = 0.99):
     def make():
         # A SIGTERM to the whole process group (systemd, a closing terminal) must leave
         # the workers running until the trainer has saved; it then kills them itself.
@@ -43,7 +45,7 @@ def _env_factory(stage: str, mode: str, small: bool, overrides: dict[str, Any], 
             signal.signal(signal.SIGTERM, signal.SIG_IGN)
         except ValueError:
             pass
-        env = _labelled(worker_env(stage, mode, small, overrides), hazard_labels)
+        env = _labelled(worker_env(stage, mode, small, overrides), hazard_labels, hazard_shaping, gamma)
         env.reset(seed=seed)
         return env
 
@@ -51,15 +53,18 @@ def _env_factory(stage: str, mode: str, small: bool, overrides: dict[str, Any], 
 
 
 def make_vec_env(spec: TrainSpec, stage: str, n_envs: int, normalize_reward: bool = False, gamma: float = 0.99,
-                 hazard_labels: bool = False):
+                 hazard_labels: bool = False, hazard_shaping: float = 0.0):
     """The training envs: ``n_envs`` workers (subprocesses when > 1), monitored, and with
     ``normalize_reward`` wrapped in VecNormalize on rewards only (the learner sees
     scaled rewards; the callback logs the original ones). ``hazard_labels`` adds the
-    auxiliary head's ``obs["hazard"]`` (agents/aux_hazard.py)."""
+    auxiliary head's ``obs["hazard"]``, ``hazard_shaping`` > 0 the shaping reward of that
+    weight (the learner sees it; the callback logs the env's reward without it;
+    agents/aux_hazard.py)."""
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor, VecNormalize
 
     ov = {"new_map_every": spec.new_map_every, **spec.overrides}
-    fns = [_env_factory(stage, spec.mode, spec.small, ov, spec.seed + 1000 * i, hazard_labels) for i in range(n_envs)]
+    fns = [_env_factory(stage, spec.mode, spec.small, ov, spec.seed + 1000 * i, hazard_labels, hazard_shaping, gamma)
+           for i in range(n_envs)]
     if n_envs > 1:
         vec = SubprocVecEnv(fns, start_method="forkserver")
     else:
@@ -67,7 +72,7 @@ def make_vec_env(spec: TrainSpec, stage: str, n_envs: int, normalize_reward: boo
         from lunar_demo.curricula import make_env
 
         vec = DummyVecEnv([lambda: _labelled(make_env(stage, mode=spec.mode, small=spec.small, overrides=ov),
-                                             hazard_labels)])
+                                             hazard_labels, hazard_shaping, gamma)])
     vec = VecMonitor(vec)
     vec.seed(spec.seed)
     if normalize_reward:

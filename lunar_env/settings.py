@@ -171,6 +171,8 @@ SETTINGS: tuple[Setting, ...] = (
     S("ppo.ent_anneal", bool, paper=False, help="entropy bonus falls linearly to 0 over the run"),
     S("ppo.aux_hazard", float, 0.0, 100.0, None, "-", 0.0,
       "weight of an auxiliary head that learns blocked headings from the true map (training only; 0: off)"),
+    S("ppo.hazard_shaping", float, 0.0, 100.0, None, "-", 0.0,
+      "weight of a shaping reward for facing steep ground 3 m ahead, from the true map (training only; 0: off)"),
     # ---- DQN preset fields (--hp), paper values from Table 4
     S("dqn.network", str, paper="paper", help="features extractor: paper (Figure 5) or light", choices=("paper", "light")),
     S("dqn.heading_gain", float, 0.0, 100.0, None, "-", 1.0, "input gain on the state's heading error"),

@@ -104,3 +104,58 @@ def test_an_agent_without_the_head_seeds_a_run_with_it(tmp_path):
 def test_the_settings_table_refuses_a_negative_weight():
     with pytest.raises(ConfigError, match="aux_hazard"):
         check_hyper("ppo", {"aux_hazard": -1.0})
+
+
+def _straight_on(env, start, steps=60):
+    """Drive straight on from ``start`` towards (16, 0); the shaping of each step and the env's end."""
+    from lunar_demo.agents.baselines import steer_action
+
+    env.reset(seed=0, options={"start": start, "goal": (16.0, 0.0)})
+    first, shaped = env._ahead, []
+    for _ in range(steps):
+        _, _, terminated, truncated, info = env.step(steer_action(0.0, slow=False))
+        shaped.append(info["shaping"])
+        if terminated or truncated:
+            break
+    return first, np.array(shaped), terminated
+
+
+def test_hazard_shaping_is_potential_based_and_charges_for_facing_a_crater_wall():
+    env = HazardLabels(make_env(crater_map(), mode="kinematic"), labels=False, shaping=2.0, gamma=1.0)
+    try:
+        assert HAZARD_KEY not in env.observation_space.spaces  # shaping alone adds no observation
+        first, shaped, terminated = _straight_on(env, (0.0, 0.0, 0.0))
+        assert first == 0.0 and terminated  # the wall is 8.5 m off, beyond the planner's 3 m; the rover drives into it
+        assert shaped.min() < -0.5  # driving on once the wall is within 3 m costs at once
+        assert shaped[-1] > 0.5  # and the episode's end gives the potential back
+        near, _, _ = _straight_on(env, (3.0, 0.0, 0.0), steps=1)
+        assert near > 0.5  # 5.5 m off, the corridor straight ahead crosses the wall
+        # γ = 1: the shaping telescopes to Φ(s_end) − Φ(s_0), with Φ = 0 once the episode ends
+        assert shaped.sum() == pytest.approx(2.0 * (first - (0.0 if terminated else env._ahead)), abs=1e-9)
+        away, shaped_away, _ = _straight_on(env, (3.0, 0.0, np.pi), steps=10)
+        assert away == 0.0 and not shaped_away.any()  # facing away from the crater: nothing
+    finally:
+        env.close()
+
+
+def _first_rollout_returns(tmp_path, name, shaping):
+    spec = _spec(tmp_path, name, stages=["hazards"], timesteps=256, mode="kinematic", network="light",
+                 hyper={"n_steps": 256, "hazard_shaping": shaping})
+    train(spec)
+    import csv
+
+    with open(tmp_path / name / "episodes.csv") as fh:
+        return [float(r["return"]) for r in csv.DictReader(fh)]
+
+
+def test_the_episode_log_records_the_env_reward_without_the_shaping(tmp_path):
+    # One rollout before any update: the same seed drives the same actions with and without
+    # the shaping, so the env's returns must match to the last digit.
+    plain = _first_rollout_returns(tmp_path, "plain", 0.0)
+    shaped = _first_rollout_returns(tmp_path, "shaped", 50.0)
+    assert plain and shaped == pytest.approx(plain, abs=1e-4)  # float32 reward buffers
+
+
+def test_the_settings_table_refuses_a_negative_shaping_weight():
+    with pytest.raises(ConfigError, match="hazard_shaping"):
+        check_hyper("ppo", {"hazard_shaping": -1.0})
