@@ -57,12 +57,23 @@ _ROWS = (
 )
 
 
-def compare_markdown(result: Optional[dict[str, Any]], state: str) -> Optional[str]:
-    """The card's text (None: keep what it shows)."""
+def compare_markdown(result: Optional[dict[str, Any]], state: str, episode: Optional[int] = None) -> Optional[str]:
+    """The card's text (None: keep what it shows).
+
+    ``state`` "stale": the result is of an earlier episode's task than ``episode``, the one
+    in view (its start, goal and, after a reset, settings differ); the card says so above
+    the table, so a class does not read it as the task on screen."""
     if state == "running":
         return "**Compare:** running PPO, DQN and A* from this episode's start and goal…"
     if not result:
         return None
+    if state == "stale":
+        was = result.get("episode")
+        of = f"episode {was}'s task" if was is not None else "an earlier task"
+        now = f" (episode {episode})" if episode is not None else ""
+        return (f"**⚠ Not the task in view:** this comparison is of {of}; the rover has moved on to another start "
+                f"and goal{now}, with the settings of its reset. Press *Compare PPO, DQN and A\\** to compare "
+                "the task in view.  \n" + compare_markdown(result, "idle"))
     paper = result.get("paper") or {}
     figs = paper.get("agents", {})
     head = "| this task | " + " | ".join(n for _, n in _NAMES) + " |\n|---|" + "---|" * len(_NAMES)

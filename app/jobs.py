@@ -235,6 +235,7 @@ class Jobs:
         out: dict[str, Any] = {"agents": {}, "paths": {}, "planned": None, "missing": {},
                                "paper": paper_figures(task["cfg"].name),
                                "stage": stage_label, "start": task["start"], "goal": task["goal"],
+                               "episode": task.get("episode"),
                                "mode": task["cfg"].mode}
         env = None
         try:

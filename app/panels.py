@@ -329,10 +329,10 @@ class Panels:
             self.plot("train", (h[:, 0], h[:, 1], h[:, 2]))
 
     # ------------------------------------------------------------------ compare
-    def update_compare(self, result: Optional[dict[str, Any]], state: str) -> None:
+    def update_compare(self, result: Optional[dict[str, Any]], state: str, episode: Optional[int] = None) -> None:
         from .compare_card import compare_markdown  # the paper's figures only beside what they measure
 
-        text = compare_markdown(result, state)
+        text = compare_markdown(result, state, episode)
         if text is not None:
             self.compare_md.content = text
 

@@ -347,7 +347,8 @@ class Playback:
 
     def _on_capture(self, cmd: Capture) -> None:
         env = self.env
-        cmd.reply(dict(cfg=env.cfg, hm=env.hm, start=env.start.copy(), goal=env.goal.copy(), seed=self.seed))
+        cmd.reply(dict(cfg=env.cfg, hm=env.hm, start=env.start.copy(), goal=env.goal.copy(), seed=self.seed,
+                        episode=self.episode))
 
     # ------------------------------------------------------------------ drawing
     def update_path(self) -> None:

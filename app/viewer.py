@@ -286,13 +286,17 @@ class LabViewer:
         if self._changed("paths", s.versions.paths):
             self.scene.set_astar(s.astar_path)
         if self._changed("compare", s.versions.compare):
-            p.update_compare(s.compare_result, s.compare_state)
-            if s.compare_result is not None and s.compare_state == "idle":
-                self.scene.set_compare(s.compare_result)
+            res = s.compare_result
+            stale = res is not None and s.compare_state == "idle" and res.get("episode", f.episode) != f.episode
+            p.update_compare(res, "stale" if stale else s.compare_state, episode=f.episode)
+            if res is not None and s.compare_state == "idle" and not stale:
+                self.scene.set_compare(res)
                 self._compare_episode = f.episode
         if self._compare_episode is not None and f.episode != self._compare_episode:
             self._compare_episode = None  # a comparison's paths belong to its episode's task
             self.scene.set_compare(None)
+            if s.compare_state == "idle":  # and its card says it is of another task now
+                p.update_compare(s.compare_result, "stale", episode=f.episode)
         if getattr(self, "_hide_compare", False):
             self._hide_compare = False
             self.scene.set_compare(None)

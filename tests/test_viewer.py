@@ -351,6 +351,32 @@ def test_publisher_sends_frames_and_panels(guarded_viewer, session):
     assert "episode" in v.panels.header.content
 
 
+
+def test_a_comparison_of_an_earlier_task_is_marked_on_its_card(guarded_viewer, session):
+    v = guarded_viewer
+    session.set_paused(True)  # small scene1's episodes end every few seconds: hold this one
+    session.compare()
+    wait_until(lambda: "| this task |" in v.panels.compare_md.content, timeout=60, what="the comparison's table")
+    assert "Not the task in view" not in v.panels.compare_md.content
+    compared = session.compare_result["episode"]
+    assert compared is not None
+    session.reset()  # another start and goal
+    wait_until(lambda: "Not the task in view" in v.panels.compare_md.content, timeout=10, what="the stale mark")
+    text = v.panels.compare_md.content
+    assert f"episode {compared}'s task" in text and "| this task |" in text  # the old table stays, marked
+
+
+def test_the_stale_compare_card_names_both_episodes():
+    from lunar_demo.app.compare_card import compare_markdown
+
+    res = {"agents": {"astar": {"label": "A*", "termination": "goal"}}, "paths": {}, "missing": {}, "paper": {},
+           "stage": "scene1-small", "mode": "physics", "episode": 3}
+    fresh = compare_markdown(res, "idle")
+    stale = compare_markdown(res, "stale", episode=5)
+    assert "Not the task in view" not in fresh
+    assert stale.endswith(fresh) and "episode 3's task" in stale and "(episode 5)" in stale
+    assert "earlier task" in compare_markdown({**res, "episode": None}, "stale")
+
 # ----------------------------------------------------------------------------- training
 def _hanging_worker(spec, queue, stop_event) -> None:
     time.sleep(600)  # ignores Stop: the manager must terminate it
