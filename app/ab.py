@@ -343,6 +343,9 @@ def start(session, label: str, settings: Optional[dict[str, Any]] = None) -> str
     except ConfigError as exc:
         return session.say(f"B's settings: {exc}", "warn")
     settings = {k: v for k, v in (settings or {}).items() if lab.get(k) != v}  # what B changes
+    if label == session.agent_label and not settings:
+        return session.say(f"B would be A: the same agent ({label}) with the same settings drives A's path exactly, "
+                           "and its cyan rover would hide A's. Pick another agent for B or change B's α_s", "warn")
     stop(session, quiet=True)
     seed = session.seed
     run = ABRun(session, label, None, settings, build=lambda: session.catalog.build(label, seed))

@@ -374,12 +374,15 @@ class ClientControls:
     def sync(self, force: bool = False) -> None:
         """Show the session's settings, stage and agent (after a change from any browser)."""
         s = self.session
-        key = (s.versions.settings, s.versions.agents, s.stage + s.agent_label)
+        # The shown values themselves are in the key: a shared toggle (the re-scoring pin, A*
+        # path, speed) has no version of its own, and other browsers must see it at once.
+        values = [ctl.shown(self) for ctl, _ in self.shown]
+        key = (s.versions.settings, s.versions.agents, s.stage + s.agent_label, tuple(values))
         if key == self.synced and not force:
             return
         self.synced = key
-        for ctl, handle in self.shown:
-            handle.value = ctl.shown(self)
+        for (_, handle), value in zip(self.shown, values):
+            handle.value = value
         opts = tuple(s.agent_options())
         if tuple(self.agent.options) != opts:
             self.agent.options = opts

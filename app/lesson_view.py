@@ -106,6 +106,10 @@ def apply_lesson(session: "LabSession", number: Any) -> str:
     if label is None:
         return session.say(f"lesson {n} ({lesson.source}) drives '{lesson.agent}', which this lab does not have; "
                            "use astar, random, teleop or a shipped agent's name", "warn")
+    b_label = lab_agent_label(lesson.ab, session.agent_options()) if lesson.ab else None
+    if lesson.ab and b_label is None:
+        return session.say(f"lesson {n} ({lesson.source}) puts '{lesson.ab}' beside it as B, which this lab does "
+                           "not have; use astar, random or a shipped agent's name", "warn")
     values = lesson_settings(session, lesson)
     try:
         LabSettings(session._stage_config(lesson.stage)).change(values)  # check before anything is queued
@@ -120,7 +124,16 @@ def apply_lesson(session: "LabSession", number: Any) -> str:
     if label != session.agent_label:
         session.set_agent(label)
     desk.current, desk.version = n, desk.version + 1
-    return session.say(f"{lesson.heading} — {session.stage_label(lesson.stage)}, {label}, {lesson.camera} camera")
+    ab = ""
+    if b_label is not None:
+        from . import ab as ab_mod
+
+        ab_mod.start(session, b_label)  # B follows A's tasks, so it can start before A's agent is on
+        ab = f", B = {b_label} in the A/B view (Compare tab)"
+    elif session.ab is not None and session.ab.running:
+        session.stop_ab()
+        ab = "; A/B stopped (this lesson has one rover)"
+    return session.say(f"{lesson.heading} — {session.stage_label(lesson.stage)}, {label}, {lesson.camera} camera{ab}")
 
 
 def pick(session: "LabSession", heading: str) -> str:

@@ -136,4 +136,7 @@ def test_start_refuses_bad_input_with_a_message(session):
     assert "unknown agent" in session.start_ab("no such agent")
     assert "by hand" in session.start_ab("keyboard / teleop")
     assert "B's settings" in session.start_ab(ASTAR, {"alpha_s": 99.0})
+    same = session.settings()["alpha_s"]
+    assert "B would be A" in session.start_ab(session.agent_label, {"alpha_s": same})  # nothing to compare
+    assert session.ab is None or not session.ab.running
     assert "not running" in ab_mod.stop(session)

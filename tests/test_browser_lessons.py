@@ -150,6 +150,10 @@ def check_scene(page: LabPage, n: int, text: str) -> None:
     assert f"{lesson.stage} (small)" in text and f"agent shipped: {lesson.agent}" in text
     assert f"α_s = {STAGE_ALPHA[lesson.stage]} ·" in text  # the stage's paper value
     assert "Try this:" in text and "What you should see:" in text
+    if lesson.ab:  # the lesson's rover B drives beside A in the A/B view
+        page.tab("Compare")
+        page.wait_text(f"B (cyan): shipped: {lesson.ab}", timeout=60)
+        page.tab("Lessons")
     if n > 1 and lesson.camera == LESSONS[n - 2].camera:
         return  # the camera stays (the Run tab is looked at where it changes)
     page.tab("Run")

@@ -108,6 +108,31 @@ def test_every_shipped_lesson_drives_an_agent_this_lab_has(tmp_path):
         s.close()
 
 
+def test_a_lesson_with_b_starts_the_ab_view_and_the_next_lesson_stops_it(tmp_path):
+    from lunar_demo.app.lessons import lessons_dir
+
+    folder = tmp_path / "lessons"
+    folder.mkdir()
+    one = (lessons_dir() / "01-mdp.md").read_text()
+    (folder / "01.md").write_text(one.replace("agent: ppo_scene1", "agent: astar\nab: random", 1))
+    (folder / "02.md").write_text(one.replace("number: 1", "number: 2", 1).replace("agent: ppo_scene1", "agent: astar", 1))
+    s = LabSession(stage="scene1", small=True, agent="astar", mode="kinematic", runs_dir=tmp_path / "runs")
+    try:
+        s.start()
+        s.lesson_desk = LessonDesk(s.stages, folder=folder)
+        assert s.lesson_desk.lessons[0].ab == "random", s.lesson_desk.error
+        msg = apply_lesson(s, 1)
+        assert "B = random in the A/B view" in msg
+        assert s.ab is not None and s.ab.running and s.ab.label == "random" and s.ab.settings == {}
+        msg = apply_lesson(s, 2)
+        assert "A/B stopped" in msg and not s.ab.running
+        (folder / "01.md").write_text(one.replace("agent: ppo_scene1", "agent: astar\nab: ppo_nowhere", 1))
+        s.lesson_desk = LessonDesk(s.stages, folder=folder)
+        assert "which this lab does not have" in apply_lesson(s, 1) and s.lesson_desk.current == 0
+    finally:
+        s.close()
+
+
 def test_a_broken_lesson_folder_is_a_message_not_a_crash(tmp_path):
     (tmp_path / "01-x.md").write_text("no front matter")
     desk = LessonDesk(["scene1"], folder=tmp_path)

@@ -48,6 +48,9 @@ def test_a_lesson_file_parses_with_its_settings():
     l = parse_lesson(GOOD, "x.md", stages=["scene1"], agents=["straight"], settings=["alpha_s"])
     assert (l.stage, l.agent, l.camera, dict(l.settings), l.body) == ("scene1", "straight", "top",
                                                                          {"alpha_s": 0.0}, "Body.")
+    assert l.ab == ""  # no A/B unless the lesson names B
+    l = parse_lesson(GOOD.replace("agent: straight", "agent: straight\nab: straight"), "x.md", agents=["straight"])
+    assert l.ab == "straight"
 
 
 @pytest.mark.parametrize("change, message", [
@@ -61,6 +64,7 @@ def test_a_lesson_file_parses_with_its_settings():
     (("title: t", "title: t\ncolour: red"), "unknown field(s) colour"),
     (("---\nnumber", "number"), "starts with a '---' line"),
     (("title: t", "title: t\nfigures: ppo_scene1"), "figures must be a list of shipped agents' names"),
+    (("agent: straight", "agent: straight\nab: nope"), "unknown ab 'nope'"),
 ])
 def test_a_broken_lesson_names_the_file_and_the_field(change, message):
     with pytest.raises(LessonError) as e:

@@ -321,6 +321,25 @@ def test_visitor_cannot_change_a_setting_operator_can(guarded_viewer, session):
     operator.close()
 
 
+def test_a_shared_toggle_shows_in_every_browser_at_once(guarded_viewer, session):
+    v = guarded_viewer
+    c = RawClient(f"ws://127.0.0.1:{v.port}/")
+    try:
+        pin = c.gui("Pin the re-scored task")
+        assert pin["value"] is False
+        time.sleep(2.0)  # past the lab's start (its first agent and episode sync every browser anyway)
+        session.set_rescore_pin(True)  # as another browser's click does; no setting or agent changes
+
+        def shown():
+            with c._lock:
+                return any(m.get("type") == "GuiUpdateMessage" and m.get("uuid") == pin["uuid"]
+                           and m["updates"].get("value") is True for m in c.msgs)
+
+        wait_until(shown, timeout=10, what="the pin in the other browser")
+    finally:
+        c.close()
+
+
 def test_operator_url_is_a_sign_in_link(guarded_viewer):
     from urllib.parse import parse_qs, urlsplit
 

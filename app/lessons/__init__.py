@@ -14,6 +14,9 @@ Front matter fields (all required unless marked):
     camera     ``chase`` (behind the rover) or ``top`` (top-down map view)
     figures    shipped agents whose training curves the lesson shows under its text
                (optional; e.g. ``[ppo_scene1, ppo_scene2, ppo_scene3]``)
+    ab         an agent (as for ``agent``) that the lesson starts as rover B of the A/B
+               view, beside ``agent`` on the same tasks (optional; a lesson without it
+               stops a running A/B)
     try        the "try this" step, one or two sentences
     expect     what the class should observe when they do
 """
@@ -28,7 +31,7 @@ import yaml
 
 CAMERAS = ("chase", "top")
 _REQUIRED = ("number", "title", "stage", "agent", "camera", "try", "expect")
-_OPTIONAL = ("settings", "figures")
+_OPTIONAL = ("settings", "figures", "ab")
 
 
 class LessonError(ValueError):
@@ -49,6 +52,8 @@ class Lesson:
     settings: Mapping[str, Any] = field(default_factory=dict)
     #: Shipped agents whose training curves (``training_curve.png``) the lesson shows.
     figures: tuple[str, ...] = ()
+    #: The agent the lesson starts as A/B's rover B ("": no A/B).
+    ab: str = ""
     source: str = ""
 
     @property
@@ -100,9 +105,9 @@ def parse_lesson(
     number = meta["number"]
     if not isinstance(number, int) or isinstance(number, bool) or number < 1:
         raise LessonError(f"{where}: number must be a whole number from 1, not {number!r}")
-    checks = (("stage", stages), ("agent", agents))
+    checks = (("stage", stages), ("agent", agents), ("ab", agents))
     for key, known in checks:
-        if known is not None and str(meta[key]) not in set(known):
+        if key in meta and known is not None and str(meta[key]) not in set(known):
             raise LessonError(f"{where}: unknown {key} {meta[key]!r}; known: {', '.join(sorted(known))}")
     if meta["camera"] not in CAMERAS:
         raise LessonError(f"{where}: camera must be one of {', '.join(CAMERAS)}, not {meta['camera']!r}")
@@ -124,7 +129,7 @@ def parse_lesson(
     return Lesson(
         number=number, title=str(meta["title"]), stage=str(meta["stage"]), agent=str(meta["agent"]),
         camera=str(meta["camera"]), try_this=str(meta["try"]), expect=str(meta["expect"]),
-        body=body, settings=values, figures=tuple(figures), source=where,
+        body=body, settings=values, figures=tuple(figures), ab=str(meta.get("ab") or ""), source=where,
     )
 
 
