@@ -109,12 +109,14 @@ def test_the_sweeps_view_lists_a_study_and_loads_a_trials_agent(operator, lab, a
                       timeout=30, what="the trade-off plot")
     operator.open_dropdown("Sweep trial")
     operator.page.get_by_role("option", name=re.compile(r"^#0 alpha_s=1 ")).click(force=True)
+    # As B first, beside the lab's own agent (A/B refuses a B that is A: the rover would hide it).
+    operator.click("run as B")
+    operator.tab("Compare")
+    operator.wait_for(lambda: re.search(r"B \(cyan\): sweep: lab-scene1-alpha_s-\S+ #0", operator.panel_text()),
+                      timeout=60, what="the trial's agent as B")
+    operator.tab("Sweeps")
     operator.click("drive the rover")
     operator.wait_for(lambda: re.search(r"· sweep: lab-scene1-alpha_s-\S+ #0 · episode", operator.panel_text()),
                       timeout=90, what="the trial's agent driving the rover")
     operator.dismiss_notifications()
     operator.screenshot(str(artifacts / "sweeps_view.png"))
-    operator.click("run as B")
-    operator.tab("Compare")
-    operator.wait_for(lambda: re.search(r"B \(cyan\): sweep: lab-scene1-alpha_s-\S+ #0", operator.panel_text()),
-                      timeout=60, what="the trial's agent as B")
