@@ -188,7 +188,11 @@ def test_a_setting_change_starts_a_new_plot_series(operator):
                               what="an episode of lesson 1 (scene1, α_s = 0.5) in the Return plot")
     operator.tab("Reward")
     operator.set_number(ALPHA, 2)
-    operator.wait_text("→ 2.00 at the next reset", timeout=30)
+    # Pending until the next reset; small scene1's episodes end every few seconds, and a loaded
+    # machine may draw the panel only after that reset has applied it (CI once missed the arrow).
+    operator.wait_for(lambda: "→ 2.00 at the next reset" in operator.panel_text()
+                      or re.search(r"α_s \(Eq\. 3\)\s+2\.00(?! →)", operator.panel_text()), timeout=30,
+                      what="α_s = 2 pending or applied in the reward-terms panel")
     operator.click("Reset now to apply")
     operator.tab("Metrics")
     labels = operator.wait_for(lambda: (lambda l: l if any("scene1-small · α_s=2" in x for x in l) else None)(
