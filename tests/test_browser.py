@@ -107,7 +107,11 @@ def test_stage_picker_switches_to_scene1(operator, artifacts):
 def test_alpha_s_changes_the_reward_terms(operator, artifacts):
     operator.tab("Reward")
     operator.set_number(ALPHA, 0)
-    operator.wait_text("→ 0.00 at the next reset", timeout=30)  # says when it applies
+    # It says when it applies, until the next reset applies it (small scene1's episodes end every
+    # few seconds, and a loaded machine may draw the panel only after that reset).
+    operator.wait_for(lambda: "→ 0.00 at the next reset" in operator.panel_text()
+                      or terms(operator).get("α_s (Eq. 3)") == "0.00", timeout=30,
+                      what="α_s = 0 pending or applied in the reward terms")
     operator.click("Reset now to apply")
 
     def applied():
