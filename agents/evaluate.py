@@ -74,8 +74,19 @@ def valid_agents_text() -> str:
 
     shipped = ", ".join(sorted(list_agents(shipped_agents_dir()))) or "none shipped yet"
     return (f"built in: {', '.join(BUILTIN_AGENTS)}; shipped: {shipped}; a folder with agent.json; "
-            "or astar+NAME (A* waypoints for a trained agent NAME), flatdepth+AGENT (AGENT sees only "
+            "or astar+NAME (A* waypoints for a trained agent NAME; astar-safe+NAME plans them with "
+            "astar-safe's slope cost), flatdepth+AGENT (AGENT sees only "
             "flat-ground depth frames: the causal check that it steers by its camera)")
+
+
+#: Waypoint specs: ``astar+NAME`` plans with a 15° limit and no slope cost (as before),
+#: ``astar-safe+NAME`` with ``astar-safe``'s (a 15° limit and a slope cost).
+WAYPOINT_PREFIXES = ("astar-safe+", "astar+")
+
+
+def waypoint_prefix(spec: str) -> str:
+    """The waypoint prefix ``spec`` starts with ("astar+", "astar-safe+"), or ""."""
+    return next((p for p in WAYPOINT_PREFIXES if spec.startswith(p)), "")
 
 
 def resolve_agent_path(spec: str) -> Path:
@@ -102,7 +113,7 @@ def make_agent(spec: str, env, seed: int = 0, greedy: bool | None = None):
 
 def _make_agent(spec: str, env, seed: int = 0, greedy: bool | None = None):
     """An agent from a spec: a built-in (``astar``, ``astar-safe``, ``local``, ``straight``,
-    ``random``), a saved-agent folder or a shipped name, or ``astar+AGENT``: A* waypoints
+    ``random``), a saved-agent folder or a shipped name, or ``astar+AGENT`` (``astar-safe+AGENT``): A* waypoints
     with that agent as the local planner, or ``flatdepth+AGENT``: AGENT fed flat-ground depth
     frames (agents/probes.py)."""
     if spec.startswith("flatdepth+"):
@@ -124,11 +135,14 @@ def _make_agent(spec: str, env, seed: int = 0, greedy: bool | None = None):
         from .baselines import LocalPlannerAgent
 
         return LocalPlannerAgent()
-    if spec.startswith("astar+"):
+    prefix = waypoint_prefix(spec)
+    if prefix:
         from .hierarchical import WaypointPolicyAgent
+        from .traversability import SAFE_ASTAR, TraversabilityConfig
 
-        folder = resolve_agent_path(spec[len("astar+"):])
-        return WaypointPolicyAgent(_load_for(folder, env, greedy), name=f"astar+{folder.name}")
+        folder = resolve_agent_path(spec[len(prefix):])
+        cfg = SAFE_ASTAR if prefix == "astar-safe+" else TraversabilityConfig()
+        return WaypointPolicyAgent(_load_for(folder, env, greedy), name=f"{prefix}{folder.name}", cfg=cfg)
 
     return _load_for(resolve_agent_path(spec), env, greedy)
 

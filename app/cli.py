@@ -446,7 +446,7 @@ def train(
 # ------------------------------------------------------------------------- eval
 _AGENT_HELP = ("a saved agent folder, a shipped agent's name, astar (the paper's A*), astar-safe "
                "(15° limit + slope cost), local (privileged local planner), straight (steers at the goal), "
-               "random, or astar+NAME (A* waypoints for agent NAME)")
+               "random, or astar+NAME (A* waypoints for agent NAME; astar-safe+NAME: waypoints from astar-safe)")
 
 
 def _check_actions(actions: Optional[str], greedy: Optional[bool]) -> Optional[str]:
@@ -464,7 +464,7 @@ def _check_actions(actions: Optional[str], greedy: Optional[bool]) -> Optional[s
 
 def _check_agent_spec(spec: str, what: str = "--agent") -> None:
     """A bad agent name fails before any env is built, with the valid ones listed."""
-    from lunar_demo.agents.evaluate import BUILTIN_AGENTS, resolve_agent_path
+    from lunar_demo.agents.evaluate import BUILTIN_AGENTS, resolve_agent_path, waypoint_prefix
     from lunar_demo.agents.store import AgentError
 
     while spec.startswith("flatdepth+"):
@@ -472,7 +472,7 @@ def _check_agent_spec(spec: str, what: str = "--agent") -> None:
     if spec in BUILTIN_AGENTS:
         return
     try:
-        resolve_agent_path(spec[len("astar+"):] if spec.startswith("astar+") else spec)
+        resolve_agent_path(spec[len(waypoint_prefix(spec)):])
     except AgentError as exc:
         raise UserError(f"{what}: {exc}") from None
 

@@ -77,5 +77,10 @@ def test_no_path_falls_back_to_the_goal_and_specs_resolve():
     env = stage_env("scene1", mode="kinematic", small=True)
     a = make_agent("astar+ppo_scene1", env)
     assert isinstance(a, WaypointPolicyAgent) and a.name == "astar+ppo_scene1"
+    from lunar_demo.agents.traversability import SAFE_ASTAR
+
+    safe = make_agent("astar-safe+ppo_scene1", env)  # the waypoints of astar-safe: 15° and a slope cost
+    assert isinstance(safe, WaypointPolicyAgent) and safe.name == "astar-safe+ppo_scene1"
+    assert safe.planner.cfg == SAFE_ASTAR and a.planner.cfg != SAFE_ASTAR
     with pytest.raises(ValueError, match="astar\\+NAME"):
         make_agent("astar+no_such_agent", env)
