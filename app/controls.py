@@ -306,8 +306,7 @@ class ClientControls:
         # client that floods changes and never reads cannot pile them up.
         if event.client is not None and now - self._notified_at > 2.0:
             self._notified_at = now
-            event.client.add_notification("Watch only", self._watch_only_text() + back, auto_close_seconds=6,
-                                          color="red")
+            self.notify(self._watch_only_text() + back, "Watch only", color="red", seconds=6)
 
     def _wire(self, handle, ctl: Control) -> None:
         """Attach the control's action behind the server-side operator check."""
@@ -351,20 +350,21 @@ class ClientControls:
         if ok:
             access.grant(self.client.client_id)
             self.viewer.rebuild_controls(self.client)
-            self.client.add_notification("Unlocked", "This browser is now an operator.", auto_close_seconds=4)
+            self.notify("This browser is now an operator.", "Unlocked", seconds=4)
         else:
             if "wait" in msg.lower():
                 log.warning("wrong operator tokens from %s: backing off", self.remote)
-            self.client.add_notification("Wrong token", msg, auto_close_seconds=4, color="red")
+            self.notify(msg, "Wrong token", color="red", seconds=4)
 
-    def notify(self, msg: str, title: str = "lunar-demo", color: Optional[str] = None) -> None:
+    def notify(self, msg: str, title: str = "lunar-demo", color: Optional[str] = None, seconds: float = 3) -> None:
         """Show one short notice, replacing this browser's last one: toasts never pile up
-        over each other (every message also stays in the Messages panel)."""
+        over each other, a visitor's "Watch only" ones included (every message also stays
+        in the Messages panel)."""
         last, self._notice = getattr(self, "_notice", None), None
         if last is not None:
             with contextlib.suppress(Exception):  # closed by its timer or by hand already
                 last.remove()
-        self._notice = self.client.add_notification(title, msg, auto_close_seconds=3, color=color)
+        self._notice = self.client.add_notification(title, msg, auto_close_seconds=seconds, color=color)
 
     # ---------------------------------------------------------------- state
     def remove(self) -> None:

@@ -140,6 +140,13 @@ def test_a_value_forced_into_a_visitors_box_snaps_back_with_a_notice(visitor, op
     assert "Watch only" in visitor.panel_text()
     visitor.pause(1.5)  # the notice's slide-in
     visitor.screenshot(str(artifacts / "visitor_snapped_back.png"))
+    # A second forced change past the 2 s throttle replaces the notice instead of stacking another.
+    box.evaluate("el => el.removeAttribute('disabled')")
+    box.fill("1.75")
+    box.press("Tab")
+    visitor.wait_for(lambda: box.input_value() == "0.25", timeout=30, what="the visitor's box back again")
+    visitor.pause(1.0)
+    assert visitor.page.get_by_text("Watch only", exact=True).count() == 1
     operator.tab("Reward")
     assert operator.field(ALPHA).input_value() == "0.25"  # the lab still runs 0.25
 
