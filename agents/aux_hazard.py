@@ -22,6 +22,8 @@ action logits are read from.
   ``--resume`` and never shipped (``policy.pt`` holds the policy only).
 
 ``--hp aux_hazard=1`` turns it on; 0 (every preset's value) is PPO unchanged.
+``--hp hazard_shaping=W`` uses the same map signal differently: as potential-based reward
+shaping in :class:`HazardLabels` (no labels, no head; session 8's run 13).
 """
 
 from __future__ import annotations
@@ -64,8 +66,8 @@ class HazardLabels(gym.Wrapper):
     * ``shaping`` > 0: adds potential-based shaping (Ng, Harada & Russell 1999) to the
       reward, F = γ·Φ(s′) − Φ(s) with Φ(s) = −shaping · :func:`hazard_ahead` (how steep
       the corridor straight ahead is, 0 below 10°, 1 at 20° or off the map) and Φ = 0 at
-      an episode's end. Over an episode F sums to −Φ(s₀), a constant of the task, so it
-      leaves the optimal policy unchanged; what it changes is when the signal arrives:
+      an episode's end. Over an episode F's discounted sum is −Φ(s₀), a constant of the
+      task, so it leaves the optimal policy unchanged; what it changes is when the signal arrives:
       turning towards a crater wall 3 m off costs at once, turning away from it pays at
       once, instead of one attitude penalty 2 steps (0.4 m) after the wall is reached.
       ``info["shaping"]`` holds F, so the episode log can record the env's own reward.
