@@ -30,16 +30,19 @@ def open_storage(url: str):
         return url
     path = Path(url[len("sqlite:///"):])
     path.parent.mkdir(parents=True, exist_ok=True)
+    def storage():
+        # A viewer may read while the driver writes: wait for SQLite's lock instead of failing.
+        return optuna.storages.RDBStorage(url, engine_kwargs={"connect_args": {"timeout": 30}})
+
     with _creation_lock(path):
-        for attempt in range(STORAGE_TRIES):
+        for attempt in range(STORAGE_TRIES - 1):
             try:
-                # A viewer may read while the driver writes: wait for SQLite's lock instead of failing.
-                return optuna.storages.RDBStorage(url, engine_kwargs={"connect_args": {"timeout": 30}})
+                return storage()
             except Exception as e:  # noqa: BLE001 - SQLAlchemy's OperationalError or Optuna's wrapper of it
-                if attempt == STORAGE_TRIES - 1 or not _creation_race(e):
+                if not _creation_race(e):
                     raise
                 time.sleep(0.2 * (attempt + 1))
-    raise AssertionError("unreachable")
+        return storage()  # the last try raises what it meets
 
 
 STORAGE_TRIES = 5

@@ -126,9 +126,7 @@ def apply_lesson(session: "LabSession", number: Any) -> str:
     desk.current, desk.version = n, desk.version + 1
     ab = ""
     if b_label is not None:
-        from . import ab as ab_mod
-
-        ab_mod.start(session, b_label)  # B follows A's tasks, so it can start before A's agent is on
+        session.start_ab(b_label)  # B follows A's tasks, so it can start before A's agent is on
         ab = f", B = {b_label} in the A/B view (Compare tab)"
     elif session.ab is not None and session.ab.running:
         session.stop_ab()

@@ -106,7 +106,6 @@ class LabViewer:
         self.scene = SceneView(self.server, max_vertices=max_vertices)
         self.panels = Panels(self.server)
         self.lessons = LessonView()  # the Lessons tab, the map-build note, lesson and top-down cameras
-        self._compare_episode: Optional[int] = None  # the episode whose comparison paths are drawn
         self.clients: dict[int, ClientControls] = {}
         self._clients_lock = threading.Lock()
         # The shared tab handles admit one `with` at a time: browsers connecting together
@@ -285,18 +284,14 @@ class LabViewer:
         ab_view.publish(self, f)  # the A/B card, the Sweeps tab, their pickers (app/ab_view.py)
         if self._changed("paths", s.versions.paths):
             self.scene.set_astar(s.astar_path)
-        if self._changed("compare", s.versions.compare):
-            res = s.compare_result
-            stale = res is not None and s.compare_state == "idle" and res.get("episode", f.episode) != f.episode
-            p.update_compare(res, "stale" if stale else s.compare_state, episode=f.episode)
-            if res is not None and s.compare_state == "idle" and not stale:
-                self.scene.set_compare(res)
-                self._compare_episode = f.episode
-        if self._compare_episode is not None and f.episode != self._compare_episode:
-            self._compare_episode = None  # a comparison's paths belong to its episode's task
-            self.scene.set_compare(None)
-            if s.compare_state == "idle":  # and its card says it is of another task now
-                p.update_compare(s.compare_result, "stale", episode=f.episode)
+        # A comparison belongs to its episode's task (the result names it): once the rover is on
+        # another, its card says so and its paths go.
+        res = s.compare_result
+        stale = res is not None and res.get("episode") != f.episode
+        if self._changed("compare", s.versions.compare) | self._changed("compare_stale", stale):
+            state = "stale" if stale and s.compare_state == "idle" else s.compare_state
+            p.update_compare(res, state, episode=f.episode)
+            self.scene.set_compare(res if res is not None and state == "idle" else None)
         if getattr(self, "_hide_compare", False):
             self._hide_compare = False
             self.scene.set_compare(None)
