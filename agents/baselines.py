@@ -7,6 +7,11 @@
   height map, but only ``lookahead_m`` ahead and within a fan of headings, about what
   the lidar (180°, paper §3.2) and depth camera cover, so it is the ceiling for what
   local sensing allows: a policy with a perfect hazard detector and no map.
+* :class:`SeenLocalPlannerAgent` (``local-seen``): the same planner, but it knows the
+  slope only of the cells its own depth camera and lidar returns landed on in the last
+  ``memory_steps`` steps (the policy's 4-frame depth stack by default); ground behind a
+  rim, outside the 57° field of view or left behind reads as flat. The ceiling for a
+  policy that perceives perfectly what its sensors return and remembers what it stacks.
 
 Both speak the env's Table-1 actions (``lunar_env.env.ACTIONS``: k < 5 drives at
 1 m/s, else 0.5 m/s; ω = [1, 0.5, 0, −0.5, −1][k % 5] rad/s) and have the evaluator's
@@ -22,7 +27,8 @@ from __future__ import annotations
 import math
 import weakref
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from collections import deque
+from typing import Any, Callable, NamedTuple
 
 import numpy as np
 
@@ -36,6 +42,7 @@ __all__ = [
     "LocalDecision",
     "LocalPlannerAgent",
     "LocalPlannerConfig",
+    "SeenLocalPlannerAgent",
     "StraightAgent",
     "local_action",
     "local_decision",
@@ -134,18 +141,25 @@ class LocalDecision(NamedTuple):
 _CORRIDOR_CACHE: "weakref.WeakKeyDictionary[HeightMap, dict[float, np.ndarray]]" = weakref.WeakKeyDictionary()
 
 
+def _dilate(slope: np.ndarray, half_width_m: float, cell: float) -> np.ndarray:
+    """[deg] max of ``slope`` within ``half_width_m`` of each cell (a disc footprint)."""
+    from scipy.ndimage import maximum_filter
+
+    r = half_width_m / cell
+    k = int(math.floor(r + 1e-9))
+    if not k:
+        return slope.copy()
+    off = np.arange(-k, k + 1)
+    disc = (off[:, None] ** 2 + off[None, :] ** 2) <= r * r + 1e-9
+    return maximum_filter(slope, footprint=disc, mode="nearest")
+
+
 def corridor_slope(hm: HeightMap, half_width_m: float) -> np.ndarray:
     """[deg] max slope within ``half_width_m`` of each cell (cached per map and width)."""
     per = _CORRIDOR_CACHE.setdefault(hm, {})
     out = per.get(half_width_m)
     if out is None:
-        from scipy.ndimage import maximum_filter
-
-        r = half_width_m / hm.cell
-        k = int(math.floor(r + 1e-9))
-        off = np.arange(-k, k + 1)
-        disc = (off[:, None] ** 2 + off[None, :] ** 2) <= r * r + 1e-9
-        out = maximum_filter(slope_map(hm), footprint=disc, mode="nearest") if k else slope_map(hm).copy()
+        out = _dilate(slope_map(hm), half_width_m, hm.cell)
         out.setflags(write=False)
         per[half_width_m] = out
     return out
@@ -182,7 +196,12 @@ def _candidates(cfg: LocalPlannerConfig, cell: float) -> tuple[np.ndarray, np.nd
     return got
 
 
-def local_decision(env: Any, cfg: LocalPlannerConfig = LocalPlannerConfig()) -> LocalDecision:
+#: ``slope_at(i, j) -> deg``: the corridor slope the planner believes at cells (i, j).
+SlopeAt = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+def local_decision(env: Any, cfg: LocalPlannerConfig = LocalPlannerConfig(),
+                   slope_at: SlopeAt | None = None) -> LocalDecision:
     """The local planner's choice for the env's current state (no memory of earlier steps).
 
     Each candidate heading (``fan_deg`` either side of the rover's, every ``step_deg``)
@@ -193,6 +212,9 @@ def local_decision(env: Any, cfg: LocalPlannerConfig = LocalPlannerConfig()) -> 
     is, the one with the gentlest mean slope (the way out of a hazard). The rover drives
     at 0.5 m/s when the chosen heading is more than ``hard_turn_rad`` off or the path
     straight ahead is blocked within ``slow_near_m``, else at 1 m/s.
+
+    ``slope_at`` replaces the true map's corridor slope with what the planner believes
+    (:class:`SeenLocalPlannerAgent`: only what its sensors returned).
     """
     env = getattr(env, "unwrapped", env)
     hm = env.hm
@@ -209,7 +231,10 @@ def local_decision(env: Any, cfg: LocalPlannerConfig = LocalPlannerConfig()) -> 
     wx = x + pts[..., 0] * c - pts[..., 1] * sn
     wy = y + pts[..., 0] * sn + pts[..., 1] * c
     i, j = hm.index_of_xy(wx, wy)
-    slope = corridor_slope(hm, cfg.half_width_m)[j, i].astype(np.float64)
+    if slope_at is None:
+        slope = corridor_slope(hm, cfg.half_width_m)[j, i].astype(np.float64)
+    else:
+        slope = np.asarray(slope_at(i, j), np.float64)
     slope[~hm.contains(wx, wy, cfg.edge_margin_m)] = np.inf
     # Ground beyond the goal does not matter (the episode ends there).
     slope[:, s > dist + cfg.half_width_m] = 0.0
@@ -272,3 +297,90 @@ class LocalPlannerAgent:
 
     def decide(self, env: Any) -> LocalDecision:
         return local_decision(env, self.cfg)
+
+
+class SeenLocalPlannerAgent(LocalPlannerAgent):
+    """The local planner limited to the ground its own sensors returned (``local-seen``).
+
+    Each step it marks the map cells the env's depth frame and lidar scan landed on
+    (returns short of the sensors' maximum range) and keeps the marks of the last
+    ``memory_steps`` steps. The planner then sees the true slope of marked cells and
+    flat ground everywhere else: behind a crater's rim, outside the camera's field of
+    view, or passed more than ``memory_steps`` steps ago. With ``memory_steps`` at the
+    depth stack's length (the default) it remembers what the policy's observation
+    holds, so it bounds what a policy could reach with perfect perception of its own
+    sensors; ``memory_steps=0`` keeps every mark of the episode (a mapping rover).
+
+    Args:
+        cfg, overrides: as :class:`LocalPlannerAgent`.
+        memory_steps: steps whose returns are remembered, the current one included;
+            None: the env's ``depth.stack``; 0: the whole episode.
+    """
+
+    name = "local-seen"
+
+    def __init__(self, cfg: LocalPlannerConfig | None = None, memory_steps: int | None = None,
+                 **overrides: Any) -> None:
+        super().__init__(cfg, **overrides)
+        if memory_steps is not None and memory_steps < 0:
+            raise ValueError(f"memory_steps must be ≥ 0 (0: the whole episode), got {memory_steps}")
+        self.memory_steps = memory_steps
+        self._hm: HeightMap | None = None
+
+    def reset(self, env: Any, seed: int | None = None) -> None:
+        u = getattr(env, "unwrapped", env)
+        if u.hm is None:
+            raise RuntimeError("local-seen planner: call env.reset() first")
+        self._hm = u.hm
+        self._keep = u.cfg.depth.stack if self.memory_steps is None else self.memory_steps
+        self._count = np.zeros(u.hm.heights.shape, np.int32)  # marks per cell in the window
+        self._marks: deque[np.ndarray] = deque()
+        self._seen_step = -1
+
+    def seen(self) -> np.ndarray:
+        """(ny, nx) bool: the cells the planner currently knows."""
+        return self._count > 0
+
+    def _look(self, u: Any) -> None:
+        """Mark the cells this step's depth frame and lidar scan landed on (once per step)."""
+        step = len(u.path)
+        if step == self._seen_step:
+            return
+        self._seen_step = step
+        st = u.state_rover
+        pts = [u._lidar.endpoints(st.position, st.rotation, u._ranges)[u._ranges < u.cfg.lidar.range_max_m - 1e-6]]
+        if u.cfg.depth.enabled:
+            hit = u._depth_m < u.cfg.depth.range_max_m - 1e-6
+            pts.append(u._depth.points(st.position, st.rotation, u._depth_m)[hit])
+        xy = np.concatenate(pts)[:, :2]
+        xy = xy[u.hm.contains(xy[:, 0], xy[:, 1])]
+        i, j = u.hm.index_of_xy(xy[:, 0], xy[:, 1])
+        cells = np.unique(j * u.hm.nx + i)
+        self._count.reshape(-1)[cells] += 1
+        self._marks.append(cells)
+        if self._keep and len(self._marks) > self._keep:
+            self._count.reshape(-1)[self._marks.popleft()] -= 1
+
+    def _slope_at(self, u: Any) -> SlopeAt:
+        """Corridor slope over the seen cells near the rover (a window the candidates fit in)."""
+        hm, cfg = u.hm, self.cfg
+        x, y = float(u.state_rover.position[0]), float(u.state_rover.position[1])
+        reach = cfg.lookahead_m + cfg.half_width_m + 2 * hm.cell
+        (i0, i1), (j0, j1) = hm.index_of_xy(np.array([x - reach, x + reach]), np.array([y - reach, y + reach]))
+        window = np.where(self._count[j0:j1 + 1, i0:i1 + 1] > 0, slope_map(hm)[j0:j1 + 1, i0:i1 + 1], 0.0)
+        corr = _dilate(window, cfg.half_width_m, hm.cell)
+
+        def slope_at(i: np.ndarray, j: np.ndarray) -> np.ndarray:
+            return corr[np.clip(j - j0, 0, corr.shape[0] - 1), np.clip(i - i0, 0, corr.shape[1] - 1)]
+
+        return slope_at
+
+    def decide(self, env: Any) -> LocalDecision:
+        u = getattr(env, "unwrapped", env)
+        if u.hm is not self._hm:
+            self.reset(env)
+        self._look(u)
+        return local_decision(u, self.cfg, slope_at=self._slope_at(u))
+
+    def act(self, obs: Any, env: Any) -> int:
+        return self.decide(env).action

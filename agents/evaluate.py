@@ -60,6 +60,7 @@ BUILTIN_AGENTS = {
     "astar": "the paper's A*: shortest path avoiding only ground beyond the attitude limit",
     "astar-safe": "A* with a 15° slope limit and a slope cost",
     "local": "privileged local planner: the true slope a few metres ahead",
+    "local-seen": "the local planner knowing only the ground its depth camera and lidar returned in the last 4 steps",
     "straight": "steers at the goal, blind to the terrain (the floor)",
     "random": "uniformly random actions",
 }
@@ -112,7 +113,7 @@ def make_agent(spec: str, env, seed: int = 0, greedy: bool | None = None):
 
 
 def _make_agent(spec: str, env, seed: int = 0, greedy: bool | None = None):
-    """An agent from a spec: a built-in (``astar``, ``astar-safe``, ``local``, ``straight``,
+    """An agent from a spec: a built-in (``astar``, ``astar-safe``, ``local``, ``local-seen``, ``straight``,
     ``random``), a saved-agent folder or a shipped name, or ``astar+AGENT`` (``astar-safe+AGENT``): A* waypoints
     with that agent as the local planner, or ``flatdepth+AGENT``: AGENT fed flat-ground depth
     frames (agents/probes.py)."""
@@ -135,6 +136,10 @@ def _make_agent(spec: str, env, seed: int = 0, greedy: bool | None = None):
         from .baselines import LocalPlannerAgent
 
         return LocalPlannerAgent()
+    if spec == "local-seen":
+        from .baselines import SeenLocalPlannerAgent
+
+        return SeenLocalPlannerAgent()
     prefix = waypoint_prefix(spec)
     if prefix:
         from .hierarchical import WaypointPolicyAgent

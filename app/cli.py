@@ -445,7 +445,8 @@ def train(
 
 # ------------------------------------------------------------------------- eval
 _AGENT_HELP = ("a saved agent folder, a shipped agent's name, astar (the paper's A*), astar-safe "
-               "(15° limit + slope cost), local (privileged local planner), straight (steers at the goal), "
+               "(15° limit + slope cost), local (privileged local planner), local-seen (the same, knowing only what its "
+               "camera and lidar returned), straight (steers at the goal), "
                "random, or astar+NAME (A* waypoints for agent NAME; astar-safe+NAME: waypoints from astar-safe)")
 
 

@@ -13,6 +13,7 @@ from lunar_demo.agents.astar import PAPER_ASTAR, SAFE_ASTAR, AStarAgent, Travers
 from lunar_demo.agents.baselines import (
     LocalPlannerAgent,
     LocalPlannerConfig,
+    SeenLocalPlannerAgent,
     StraightAgent,
     local_action,
     local_decision,
@@ -117,6 +118,64 @@ def test_local_planner_settings_are_validated_and_override():
     assert agent.cfg.lookahead_m == 2.0 and agent.name == "local"
 
 
+def test_local_seen_knows_only_what_its_camera_returned():
+    """The crater 40° to the left is outside the camera's 57° view: `local` sees its wall
+    in the candidates that turn toward it, `local-seen` does not, and it knows no cell
+    behind the rover or outside the camera's wedge."""
+    env = make_env(crater_map(), mode="kinematic")
+    try:
+        env.reset(seed=0, options={"start": (4.0, -3.5, 0.0), "goal": (16.0, -3.5)})
+        agent = SeenLocalPlannerAgent()
+        agent.reset(env, 0)
+        true, seen = local_decision(env), agent.decide(env)
+        toward = np.degrees(true.offsets_rad) >= 35.0  # headings at the crater, out of view
+        assert (true.max_slope_deg[toward] > 40.0).all()
+        assert (seen.max_slope_deg[toward] < 15.0).all()
+        ahead = np.abs(true.offsets_rad) <= math.radians(20.0)  # in view: the same belief
+        np.testing.assert_allclose(seen.max_slope_deg[ahead], true.max_slope_deg[ahead])
+        jj, ii = np.nonzero(agent.seen())
+        x, y = env.hm.xy_of_index(ii, jj)
+        bearing = np.degrees(np.arctan2(y + 3.5, x - 4.0))
+        assert len(x) > 100 and x.min() > 4.0 and np.abs(bearing).max() < 40.0
+    finally:
+        env.close()
+
+
+def test_local_seen_remembers_the_last_steps_only():
+    env = make_env(crater_map(), mode="kinematic")
+    try:
+        counts = {}
+        for memory in (1, 4, 0):
+            env.reset(seed=0, options={"start": (0.0, 0.0, 0.0), "goal": (16.0, 0.0)})
+            agent = SeenLocalPlannerAgent(memory_steps=memory)
+            agent.reset(env, 0)
+            known = []
+            for k in range(12):  # an arc to the left: each frame sees other ground
+                agent.decide(env)
+                agent.decide(env)  # a second look at the same step marks nothing new
+                known.append(agent.seen().copy())
+                env.step(ACTIONS.index((1.0, 1.0)))
+            counts[memory] = [int(m.sum()) for m in known]
+            if memory == 0:  # the whole episode: what was seen stays known
+                assert all((a <= b).all() for a, b in zip(known, known[1:]))
+        assert counts[1][-1] < counts[4][-1] < counts[0][-1]
+        assert counts[1][0] == counts[4][0] == counts[0][0]  # the first frame is all any knows
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="memory_steps"):
+        SeenLocalPlannerAgent(memory_steps=-1)
+
+
+def test_local_seen_avoids_a_crater_it_sees():
+    env = make_env(crater_map(), mode="kinematic", max_steps=200)
+    try:
+        info, path = drive(env, SeenLocalPlannerAgent(), (0.0, 0.0, 0.0), (16.0, 0.0))
+    finally:
+        env.close()
+    assert info["termination"] == "goal"
+    assert np.hypot(path[:, 0] - CRATER_XY[0], path[:, 1] - CRATER_XY[1]).min() > 0.5 * CRATER_D
+
+
 @pytest.mark.slow
 def test_local_reaches_most_scene2_goals():
     # A previous ad-hoc local planner reached 90 % of held-out scene2 goals; this one
@@ -172,11 +231,12 @@ def test_make_agent_resolves_every_built_in(flat_map):
     assert isinstance(s, AStarAgent) and s.name == "astar-safe" and s.cfg == SAFE_ASTAR
     assert isinstance(make_agent("straight", env), StraightAgent)
     assert isinstance(make_agent("local", env), LocalPlannerAgent)
+    assert isinstance(make_agent("local-seen", env), SeenLocalPlannerAgent)
     # one interface: every built-in is an Agent (reset(env, seed), act(obs, env), name)
-    for spec in ("astar", "astar-safe", "straight", "local", "random"):
+    for spec in ("astar", "astar-safe", "straight", "local", "local-seen", "random"):
         assert isinstance(make_agent(spec, env), Agent), spec
     assert isinstance(RandomAgent(0), Agent)
-    with pytest.raises(ValueError, match="astar-safe, local, straight, random"):
+    with pytest.raises(ValueError, match="astar-safe, local, local-seen, straight, random"):
         make_agent("no_such_agent", env)
 
 
