@@ -458,6 +458,7 @@ def evaluate(
     actions: Optional[str] = None,
     against: Optional[str] = None,
     workers: int = 1,
+    overrides: Optional[dict[str, Any]] = None,
 ) -> dict[str, Any]:
     """Table 3's figures (and more) for one agent on one stage, as ``eval --json`` prints them.
 
@@ -477,6 +478,9 @@ def evaluate(
             every pair of runs.
         workers: processes that share the tasks (:func:`run_tasks`); the figures do not
             depend on it.
+        overrides: env settings for the stage (``{"depth": {"tilt_deg": 35}}``): the
+            planners drive with these sensors; a trained agent still sees through the
+            camera it was trained with (:class:`TrainedViewAgent`).
     """
     import torch
 
@@ -487,7 +491,7 @@ def evaluate(
     torch.set_num_threads(torch_threads)
     own = env is None
     if own:
-        env = make_env(stage, mode=mode, small=small)
+        env = make_env(stage, mode=mode, small=small, overrides=overrides or None)
     try:
         main = _variants(agent_spec, env, seed, actions, greedy)
         other = _variants(against, env, seed, actions, greedy) if against else {}
@@ -504,7 +508,8 @@ def evaluate(
     runs_main = {v: got[("main", v)] for v in main}
     out = {**_block(main_agent, agent_spec, runs_main, stratify), "stage": env.cfg.name, "mode": env.cfg.mode,
            "seed": seed, "episodes_per_map": episodes_per_map,
-           "terrain": env.hm.provenance.describe() if env.hm is not None else "", "wall_s": wall}
+           "terrain": env.hm.provenance.describe() if env.hm is not None else "", "wall_s": wall,
+           "overrides": overrides or {}}
     base = stage.split("-")[0]
     if base in PAPER_TABLE3 and not small:
         out["paper"] = PAPER_TABLE3[base]
@@ -551,13 +556,15 @@ def compare(
     actions: Optional[str] = None,
     greedy: bool | None = None,
     workers: int = 1,
+    overrides: Optional[dict[str, Any]] = None,
 ) -> dict[str, Any]:
     """Table 5: every agent on every stage with the same tasks; means over all episodes.
 
     Agents take turns on each task (:func:`run_tasks`). With ``actions="both"`` a
     stochastic policy NAME appears twice, as "NAME (greedy)" and "NAME (sampled)".
     With two or more entries, ``paired`` holds McNemar's exact test for every pair on
-    the pooled episodes of all stages.
+    the pooled episodes of all stages. ``overrides`` are env settings for every stage,
+    as for :func:`evaluate`.
     """
     import torch
 
@@ -570,7 +577,7 @@ def compare(
     per_stage: dict[str, dict[str, Any]] = {}
     detail: dict[str, dict[str, Any]] = {}
     for stage in stages:
-        env = make_env(stage, mode=mode, small=small)
+        env = make_env(stage, mode=mode, small=small, overrides=overrides or None)
         try:
             runs: dict[str, Any] = {}
             for name, spec in agents.items():
@@ -597,6 +604,7 @@ def compare(
         "seed": seed,
         "episodes_per_stage": episodes,
         "episodes_per_map": episodes_per_map,
+        "overrides": overrides or {},
         "agents": {label: {"agent": label, "stages": stages, **summarize(eps, stratify)}
                    for label, eps in pooled.items()},
         "per_stage": per_stage,

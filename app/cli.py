@@ -463,6 +463,18 @@ def _check_actions(actions: Optional[str], greedy: Optional[bool]) -> Optional[s
     return actions
 
 
+def _stage_overrides(items: list[str]) -> dict[str, Any]:
+    """``--set`` for eval and compare, checked against the settings before any env is built."""
+    from lunar_env.config import ConfigError, EnvConfig, merge_overrides, validate
+
+    try:
+        overrides = parse_settings(items)
+        validate(merge_overrides(EnvConfig(), overrides))
+    except ConfigError as exc:
+        raise UserError(f"--set: {exc}") from None
+    return overrides
+
+
 def _check_agent_spec(spec: str, what: str = "--agent") -> None:
     """A bad agent name fails before any env is built, with the valid ones listed."""
     from lunar_demo.agents.evaluate import BUILTIN_AGENTS, resolve_agent_path, waypoint_prefix
@@ -488,6 +500,8 @@ _STRATIFY_OPT = typer.Option(False, "--stratify", help="Also report success on '
 _GREEDY_OPT = typer.Option(None, "--greedy/--sample", help="Same as --actions greedy / --actions sampled.")
 _WORKERS_OPT = typer.Option(1, min=1, help="Processes that share the tasks (the figures do not depend on it); up to your cores.")
 _JSON_OPT = typer.Option(False, "--json", help="Print one JSON object on stdout.")
+_EVAL_SET_OPT = typer.Option([], "--set", help="Env setting for the stage(s), e.g. --set depth.mount_height_m=1.0 "
+                             "(repeatable): planners drive with these sensors; a trained agent keeps the camera it was trained with.")
 
 
 @app.command("eval")
@@ -504,6 +518,7 @@ def eval_cmd(
     greedy: Optional[bool] = _GREEDY_OPT,
     against: Optional[str] = typer.Option(None, help="A second agent run on the same tasks, for a paired comparison (McNemar's exact p)."),
     workers: int = _WORKERS_OPT,
+    set_: list[str] = _EVAL_SET_OPT,
     as_json: bool = _JSON_OPT,
 ) -> None:
     """Table 3's figures for one agent: success, path length, slip (measured and model), attitude."""
@@ -521,7 +536,7 @@ def eval_cmd(
 
     res = evaluate(agent, stage, episodes=episodes, seed=seed, mode=mode, small=small, progress=prog,
                    episodes_per_map=episodes_per_map, stratify=stratify, actions=acts, against=against,
-                   workers=workers)
+                   workers=workers, overrides=_stage_overrides(set_))
     _emit(res, as_json, format_eval(res))
 
 
@@ -563,6 +578,7 @@ def compare(
     plot: Optional[Path] = typer.Option(None, help="Write Figure 7/9-style PNGs into this folder."),
     run: Optional[Path] = typer.Option(None, help="A training run folder whose episodes.csv to plot (Figure 7)."),
     workers: int = _WORKERS_OPT,
+    set_: list[str] = _EVAL_SET_OPT,
     as_json: bool = _JSON_OPT,
 ) -> None:
     """Table 5: agents side by side on the test scenes, the paper's numbers beside ours."""
@@ -581,7 +597,7 @@ def compare(
         _check_agent_spec(spec, f"--agents {name}")
     res = run_compare(specs, sts, episodes=episodes, seed=seed, mode=mode, small=small, progress=_log,
                       record_paths=plot is not None, episodes_per_map=episodes_per_map, stratify=stratify,
-                      actions=acts, workers=workers)
+                      actions=acts, workers=workers, overrides=_stage_overrides(set_))
     detail = res.pop("_detail", None)
     if plot is not None:
         from lunar_demo.agents.plots import plot_compare

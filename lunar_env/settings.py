@@ -132,6 +132,10 @@ SETTINGS: tuple[Setting, ...] = (
       label="Dynamics", choices=("physics", "kinematic"), browser=True),
     S("state_attitude", bool, paper=False, help="state gains pitch and roll (6-d instead of the paper's 4-d)"),
     S("depth.enabled", bool, paper=True, help="False: the depth stack stays at max range"),
+    # The camera's mount: the paper gives a Kinect on the rover's front, no height or tilt.
+    S("depth.mount_height_m", float, 0.0, 3.0, 0.05, "m", None, "depth camera height above the chassis origin"),
+    S("depth.tilt_deg", float, -30.0, 80.0, 1.0, "deg", None, "depth camera's downward tilt of the optical axis"),
+    S("depth.hfov_deg", float, 10.0, 170.0, 1.0, "deg", 57.0, "depth camera's horizontal field of view (Kinect v1: 57°)"),
     S("rover.kinematic_ramp", bool, paper=False, help="kinematic forward speed ramps at max_accel_mps2 (False: Eq. 2)"),
     S("max_steps", int, 1, 1_000_000, 1, "steps", None, "T, control steps before truncation (Table 2, per stage)"),
     S("goal_distance_m", float, 0.5, 100_000.0, 0.5, "m", None, "start-goal distance (per stage, §5.1)"),

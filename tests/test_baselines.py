@@ -260,3 +260,33 @@ def drive_seeded(env, agent, seed: int):
         obs, _, term, trunc, info = env.step(agent.act(obs, env))
         if term or trunc:
             return info, np.array(env.path)
+
+
+def test_compare_and_eval_drive_the_planners_with_the_sensors_set():
+    """``--set depth.*`` reaches the env every agent of a comparison drives: with the
+    camera off, ``local-seen`` knows only the lidar's returns and drives other paths."""
+    from lunar_demo.agents.evaluate import compare
+
+    kw = dict(episodes=2, small=True, mode="kinematic", record_paths=True)
+    seen = compare({"seen": "local-seen"}, ["hazards"], **kw)
+    blind = compare({"seen": "local-seen"}, ["hazards"], overrides={"depth": {"enabled": False}}, **kw)
+    assert seen["overrides"] == {} and blind["overrides"] == {"depth": {"enabled": False}}
+    a, b = (r["_detail"]["hazards"]["seen"] for r in (seen, blind))
+    assert any(len(x["path"]) != len(y["path"]) or not np.allclose(x["path"], y["path"]) for x, y in zip(a, b))
+    one = evaluate("local-seen", "hazards", episodes=1, small=True, mode="kinematic", record_paths=True,
+                   overrides={"depth": {"enabled": False}})
+    assert one["overrides"] == {"depth": {"enabled": False}}
+    np.testing.assert_allclose(one["episodes_detail"][0]["path"], b[0]["path"])  # eval: the same blind rover
+
+
+def test_eval_and_compare_refuse_a_bad_sensor_setting():
+    from typer.testing import CliRunner
+
+    from lunar_demo.app.cli import UserError, app
+
+    for cmd in (["eval", "--agent", "local-seen"], ["compare", "--agents", "local-seen"]):
+        res = CliRunner().invoke(app, [*cmd, "--stage", "scene1", "--episodes", "1", "--set", "depth.tilt_deg=-300"])
+        assert isinstance(res.exception, UserError), res.output  # the CLI prints it as one line, exit 2
+        assert "--set: depth.tilt_deg must be between -30 and 80" in str(res.exception)
+        res = CliRunner().invoke(app, [*cmd, "--stage", "scene1", "--episodes", "1", "--set", "depth.tilt=3"])
+        assert isinstance(res.exception, UserError) and "unknown setting 'depth.tilt'" in str(res.exception)
