@@ -325,6 +325,7 @@ class SeenLocalPlannerAgent(LocalPlannerAgent):
         if memory_steps is not None and memory_steps < 0:
             raise ValueError(f"memory_steps must be ≥ 0 (0: the whole episode), got {memory_steps}")
         self.memory_steps = memory_steps
+        self.name = "local-seen" if memory_steps is None else f"local-seen:{memory_steps}"
         self._hm: HeightMap | None = None
 
     def reset(self, env: Any, seed: int | None = None) -> None:

@@ -60,7 +60,8 @@ BUILTIN_AGENTS = {
     "astar": "the paper's A*: shortest path avoiding only ground beyond the attitude limit",
     "astar-safe": "A* with a 15° slope limit and a slope cost",
     "local": "privileged local planner: the true slope a few metres ahead",
-    "local-seen": "the local planner knowing only the ground its depth camera and lidar returned in the last 4 steps",
+    "local-seen": "the local planner knowing only the ground its depth camera and lidar returned in the last 4 steps "
+                  "(local-seen:K: the last K steps; local-seen:0: the whole episode)",
     "straight": "steers at the goal, blind to the terrain (the floor)",
     "random": "uniformly random actions",
 }
@@ -88,6 +89,23 @@ WAYPOINT_PREFIXES = ("astar-safe+", "astar+")
 def waypoint_prefix(spec: str) -> str:
     """The waypoint prefix ``spec`` starts with ("astar+", "astar-safe+"), or ""."""
     return next((p for p in WAYPOINT_PREFIXES if spec.startswith(p)), "")
+
+
+def seen_memory(spec: str) -> int | None | bool:
+    """``local-seen`` → None (the depth stack's steps), ``local-seen:K`` → K; False for any other spec.
+
+    Raises:
+        ValueError: ``local-seen:`` followed by anything but a whole number ≥ 0.
+    """
+    if spec == "local-seen":
+        return None
+    if not spec.startswith("local-seen:"):
+        return False
+    k = spec[len("local-seen:"):]
+    if not k.isdigit():
+        raise ValueError(f"agent '{spec}': local-seen:K needs K, the steps of sensor returns it remembers, "
+                         "a whole number ≥ 0 (0: the whole episode), e.g. local-seen:8")
+    return int(k)
 
 
 def resolve_agent_path(spec: str) -> Path:
@@ -136,10 +154,11 @@ def _make_agent(spec: str, env, seed: int = 0, greedy: bool | None = None):
         from .baselines import LocalPlannerAgent
 
         return LocalPlannerAgent()
-    if spec == "local-seen":
+    memory = seen_memory(spec)
+    if memory is not False:
         from .baselines import SeenLocalPlannerAgent
 
-        return SeenLocalPlannerAgent()
+        return SeenLocalPlannerAgent(memory_steps=memory)
     prefix = waypoint_prefix(spec)
     if prefix:
         from .hierarchical import WaypointPolicyAgent

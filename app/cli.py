@@ -446,7 +446,7 @@ def train(
 # ------------------------------------------------------------------------- eval
 _AGENT_HELP = ("a saved agent folder, a shipped agent's name, astar (the paper's A*), astar-safe "
                "(15° limit + slope cost), local (privileged local planner), local-seen (the same, knowing only what its "
-               "camera and lidar returned), straight (steers at the goal), "
+               "camera and lidar returned in the last 4 steps; local-seen:K the last K, local-seen:0 the episode), straight (steers at the goal), "
                "random, or astar+NAME (A* waypoints for agent NAME; astar-safe+NAME: waypoints from astar-safe)")
 
 
@@ -477,13 +477,18 @@ def _stage_overrides(items: list[str]) -> dict[str, Any]:
 
 def _check_agent_spec(spec: str, what: str = "--agent") -> None:
     """A bad agent name fails before any env is built, with the valid ones listed."""
-    from lunar_demo.agents.evaluate import BUILTIN_AGENTS, resolve_agent_path, waypoint_prefix
+    from lunar_demo.agents.evaluate import BUILTIN_AGENTS, resolve_agent_path, seen_memory, waypoint_prefix
     from lunar_demo.agents.store import AgentError
 
     while spec.startswith("flatdepth+"):
         spec = spec[len("flatdepth+"):]
     if spec in BUILTIN_AGENTS:
         return
+    try:
+        if seen_memory(spec) is not False:
+            return
+    except ValueError as exc:
+        raise UserError(f"{what}: {exc}") from None
     try:
         resolve_agent_path(spec[len(waypoint_prefix(spec)):])
     except AgentError as exc:

@@ -232,6 +232,10 @@ def test_make_agent_resolves_every_built_in(flat_map):
     assert isinstance(make_agent("straight", env), StraightAgent)
     assert isinstance(make_agent("local", env), LocalPlannerAgent)
     assert isinstance(make_agent("local-seen", env), SeenLocalPlannerAgent)
+    whole = make_agent("local-seen:0", env)
+    assert whole.memory_steps == 0 and whole.name == "local-seen:0"
+    with pytest.raises(ValueError, match="local-seen:K needs K"):
+        make_agent("local-seen:x", env)
     # one interface: every built-in is an Agent (reset(env, seed), act(obs, env), name)
     for spec in ("astar", "astar-safe", "straight", "local", "local-seen", "random"):
         assert isinstance(make_agent(spec, env), Agent), spec
@@ -290,3 +294,5 @@ def test_eval_and_compare_refuse_a_bad_sensor_setting():
         assert "--set: depth.tilt_deg must be between -30 and 80" in str(res.exception)
         res = CliRunner().invoke(app, [*cmd, "--stage", "scene1", "--episodes", "1", "--set", "depth.tilt=3"])
         assert isinstance(res.exception, UserError) and "unknown setting 'depth.tilt'" in str(res.exception)
+        res = CliRunner().invoke(app, [cmd[0], cmd[1], "local-seen:-1", "--stage", "scene1", "--episodes", "1"])
+        assert isinstance(res.exception, UserError) and "local-seen:K needs K" in str(res.exception)
