@@ -166,9 +166,9 @@ def _make_agent(spec: str, env, seed: int = 0, greedy: bool | None = None):
 
         folder = resolve_agent_path(spec[len(prefix):])
         cfg = SAFE_ASTAR if prefix == "astar-safe+" else TraversabilityConfig()
-        return WaypointPolicyAgent(_load_for(folder, env, greedy), name=f"{prefix}{folder.name}", cfg=cfg)
+        return WaypointPolicyAgent(load_for_env(folder, env, greedy), name=f"{prefix}{folder.name}", cfg=cfg)
 
-    return _load_for(resolve_agent_path(spec), env, greedy)
+    return load_for_env(resolve_agent_path(spec), env, greedy)
 
 
 class TrainedViewAgent:
@@ -241,9 +241,9 @@ def _trained_depth(folder: Path, env):
     return None if mine == env.cfg.depth else mine
 
 
-def _load_for(folder: Path, env, greedy: bool | None):
+def load_for_env(folder: Path, env, greedy: bool | None = None):
     """A saved policy for ``env``, adapted (:class:`TrainedViewAgent`) when it was trained with
-    pitch and roll in its state or with another depth camera."""
+    pitch and roll in its state or with another depth camera (eval, compare and the lab)."""
     from .store import AgentError, load_policy, read_agent_info
 
     space = env.observation_space

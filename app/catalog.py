@@ -94,16 +94,18 @@ class AgentCatalog:
 
     Args:
         runs_dir: this server's runs folder (trained runs; saved agents under ``agents/``).
-        spaces: the env's (observation_space, action_space) a policy must match.
+        env: the lab's env. A policy must match its spaces; one trained with pitch and roll
+            in its state or with another depth camera is adapted to it, as ``eval`` does
+            (:class:`lunar_demo.agents.evaluate.TrainedViewAgent`: it sees through its own camera).
         bulletin: where messages and the agent-list version go.
         deliver: called on the loader thread with ``(label, agent, live)`` for each agent
             loaded, ``live`` = (label, folder, mtime) for a training run's live policy.
     """
 
-    def __init__(self, runs_dir: Path, spaces: tuple[Any, Any], bulletin: Bulletin,
+    def __init__(self, runs_dir: Path, env: Any, bulletin: Bulletin,
                  deliver: Callable[[str, Any, Optional[tuple[str, Path, float]]], None]) -> None:
         self.runs_dir = Path(runs_dir)
-        self.spaces = spaces
+        self.env = env
         self.bulletin = bulletin
         self.deliver = deliver
         self.trainer: Any = None  # set by the jobs once training starts
@@ -237,9 +239,9 @@ class AgentCatalog:
         import torch
 
         torch.set_num_threads(1)  # the playback's forward pass must not fight training for cores
-        from lunar_demo.agents.store import load_policy
+        from lunar_demo.agents.evaluate import load_for_env
 
-        return load_policy(Path(folder), *self.spaces, name=Path(folder).name)
+        return load_for_env(Path(folder), self.env)
 
     def request(self, label: str, seed: int = 0) -> None:
         """Load ``label`` on the loader thread and deliver it (a failure is a message)."""

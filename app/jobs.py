@@ -272,6 +272,6 @@ class Jobs:
         label, folder = self.catalog.pick_policy(key, current, env.cfg.name)
         if folder is None:
             return f"no {key.upper()} agent yet: train one (Train tab, algorithm {key})"
-        from lunar_demo.agents.store import load_policy
+        from lunar_demo.agents.evaluate import load_for_env
 
-        return label, load_policy(folder, env.observation_space, env.action_space, name=folder.name)
+        return label, load_for_env(folder, env)

@@ -79,7 +79,7 @@ class LabSession:
         env = LunarRoverEnv(config=cfg, heightmap=self._dem_map() if stage == DEM_STAGE else None, map_seed=map_seed)
         self.settings_model = LabSettings(cfg)
         obs, info = env.reset(seed=int(seed))
-        self.catalog = AgentCatalog(self.runs_dir, (env.observation_space, env.action_space), self.bulletin,
+        self.catalog = AgentCatalog(self.runs_dir, env, self.bulletin,
                                     deliver=lambda label, agent, live: self.playback.put(pb.UseAgent(label, agent, live)))
         self.playback = pb.Playback(env, obs, info, int(seed), stage, self.settings_model, self.bulletin,
                                     on_agent=self.catalog.driving, every_s=self.catalog.watch_live, rate_hz=rate_hz)

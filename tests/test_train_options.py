@@ -153,5 +153,12 @@ def test_an_agent_trained_with_another_camera_sees_through_its_own_in_a_shared_e
     assert np.array_equal(seen[0], obs["depth"])
     obs_shared, _ = shared.reset(seed=3, options={"map_seed": 11})
     assert not np.array_equal(seen[0], obs_shared["depth"])
+    # The lab loads it the same way: its catalog adapts it to the lab's env.
+    from lunar_demo.app.bulletin import Bulletin
+    from lunar_demo.app.catalog import AgentCatalog
+
+    catalog = AgentCatalog(tmp_path, shared, Bulletin(), deliver=lambda *a: None)
+    lab = catalog.build("trained: cam")
+    assert isinstance(lab, TrainedViewAgent) and lab.depth_cfg == own_env.cfg.depth
     shared.close()
     own_env.close()
