@@ -193,6 +193,8 @@ class TrainedViewAgent:
         self.depth_cfg = depth
         self._camera = None
         self._stack: Optional[np.ndarray] = None
+        #: [m] the last frame of its own camera (None: it sees the env's); the lab shows it.
+        self.depth_m: Optional[np.ndarray] = None
 
     def reset(self, env, seed: int | None = None) -> None:
         self.policy.reset(env, seed)
@@ -203,7 +205,8 @@ class TrainedViewAgent:
         if self._camera is None or self._camera.hm is not env.hm:
             self._camera = DepthCamera(self.depth_cfg, env.hm)
         st = env.state_rover
-        img = self._camera.encode(self._camera.frame(st.position, st.rotation))
+        self.depth_m = self._camera.frame(st.position, st.rotation)
+        img = self._camera.encode(self.depth_m)
         if self._stack is None or env.step_count == 0:  # the env fills its stack at reset
             self._stack = np.repeat(img[None], self.depth_cfg.stack, axis=0)
         else:

@@ -378,7 +378,11 @@ class Playback:
     def publish(self) -> None:
         self._seq += 1
         cfg = self.env.cfg
-        frame = Frame(seq=self._seq, snap=self.env.snapshot(), episode=self.episode, seed=self.seed,
+        snap = self.env.snapshot()
+        own = getattr(self.agent, "depth_m", None)  # an agent with its own camera: show what it sees
+        if own is not None and own.shape == snap["depth_m"].shape:
+            snap["depth_m"] = own.copy()
+        frame = Frame(seq=self._seq, snap=snap, episode=self.episode, seed=self.seed,
                       agent=self.agent_label, action=self.action, paused=self.paused, max_steps=cfg.max_steps,
                       reward=dataclasses.asdict(cfg.reward), map_version=self.versions.map)
         with self._frame_cv:

@@ -160,5 +160,19 @@ def test_an_agent_trained_with_another_camera_sees_through_its_own_in_a_shared_e
     catalog = AgentCatalog(tmp_path, shared, Bulletin(), deliver=lambda *a: None)
     lab = catalog.build("trained: cam")
     assert isinstance(lab, TrainedViewAgent) and lab.depth_cfg == own_env.cfg.depth
+    # ... and its depth panel shows the frame the agent drove by, not the lab camera's.
+    from lunar_demo.app.session import LabSession
+
+    s = LabSession(stage="scene2", small=True, agent=str(tmp_path / "cam"), mode="kinematic", runs_dir=tmp_path, seed=3)
+    try:
+        s.preload_agent()
+        for _ in range(3):
+            s.playback.tick()
+        agent, snap = s.playback.agent, s.playback.frame.snap
+        assert isinstance(agent, TrainedViewAgent) and agent.depth_m is not None
+        np.testing.assert_array_equal(snap["depth_m"], agent.depth_m)
+        assert not np.array_equal(snap["depth_m"], s.env.snapshot()["depth_m"])
+    finally:
+        s.close()
     shared.close()
     own_env.close()
