@@ -344,7 +344,7 @@ class SeenLocalPlannerAgent(LocalPlannerAgent):
 
     def _look(self, u: Any) -> None:
         """Mark the cells this step's depth frame and lidar scan landed on (once per step)."""
-        step = len(u.path)
+        step = u.step_count
         if step == self._seen_step:
             return
         self._seen_step = step
