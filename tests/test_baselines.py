@@ -15,11 +15,13 @@ from lunar_demo.agents.baselines import (
     LocalPlannerConfig,
     SeenLocalPlannerAgent,
     StraightAgent,
+    corridor_slope,
     local_action,
     local_decision,
     steer_action,
 )
 from lunar_demo.agents.evaluate import RandomAgent, evaluate, make_agent
+from lunar_demo.agents.stratify import slope_map
 from lunar_env.config import RewardConfig
 from lunar_env.env import ACTIONS
 from lunar_env.procedural import crater_profile
@@ -82,6 +84,29 @@ def test_local_avoids_a_single_crater_where_straight_fails(mode):
         assert max(abs(info["pitch_deg"]), abs(info["roll_deg"])) < 10.0
     finally:
         env.close()
+
+
+def test_corridor_reaches_the_cells_the_wheels_can_touch():
+    """On 0.5 m cells a 0.35 m half-width still covers the neighbouring cell's wall.
+
+    A 0.4 m step rises between y = 0.5 and 1.0 m, so central differences read the row
+    y = 0.5 as 22° and the row y = 0 as flat. A rover centred anywhere in the y = 0
+    cell (|y| < 0.25) with its wheels 0.185 m out reaches into the y = 0.5 cell.
+    """
+    hm = from_function(20.0, 0.5, lambda x, y: np.where(y >= 1.0, 0.4, 0.0))
+    i, j = hm.index_of_xy(np.array([0.0, 0.0, 0.0]), np.array([0.0, 0.5, -1.0]))
+    raw = slope_map(hm)[j, i]
+    assert raw[0] < 1.0 and raw[1] > 20.0  # the path's row reads flat, the wall's steep
+    corr = corridor_slope(hm, LocalPlannerConfig().half_width_m)[j, i]
+    assert corr[0] == pytest.approx(raw[1])  # the wall one cell over counts
+    assert corr[2] < 1.0  # two cells (1 m) over it does not
+
+
+@pytest.mark.slow
+def test_local_passes_scene3_crests_and_walls():
+    """scene3's 0.5 m cells: a corridor of crossed cells only reached 2 of these 4 goals."""
+    res = evaluate("local", "scene3", episodes=4, seed=5000, mode="kinematic")
+    assert res["success_rate"] >= 0.75, res["failures"]
 
 
 def test_local_action_is_a_function_of_the_state_only():
