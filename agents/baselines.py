@@ -148,9 +148,9 @@ def _dilate(slope: np.ndarray, half_width_m: float, cell: float) -> np.ndarray:
     its cell, up to half a cell from the centre; so every cell whose centre lies within
     ``half_width_m + cell / 2`` of the cell's centre counts (a disc footprint). With the
     radius ``half_width_m`` alone, a 0.35 m half-width on scene3's 0.5 m cells covered
-    the crossed cells only: the rover's wheels rolled onto the neighbouring cells' crests
-    and walls that the planner never looked at: on the same 40 scene3 tasks it reached
-    20 % (kinematic mode 50 %) with that radius and 87.5 % (kinematic 95 %) with this one.
+    the crossed cells only, and the rover's wheels rolled onto neighbouring crests and
+    walls the planner never looked at. On the same 40 scene3 tasks it reached 20 %
+    (kinematic mode 50 %) with that radius and 87.5 % (kinematic 95 %) with this one.
     """
     from scipy.ndimage import maximum_filter
 
