@@ -67,10 +67,14 @@ def test_the_ab_view_shows_two_rovers_and_the_shared_card(operator, browser, lab
     operator.pause(1.0)  # the box's value reaches the server before the click
     operator.click("start A/B")
     operator.wait_text("A/B on the same tasks", timeout=30)
-    operator.wait_for(lambda: cyan_pixels(operator.canvas_rgb()) > before + 15, timeout=60,
-                      what="B's cyan rover on the canvas")
-    rep = canvas_report(operator.canvas_rgb())
-    assert rep["rover_pixels"] >= 20  # A's magenta beacon is still there: two rovers
+
+    def both_rovers() -> bool:
+        # One frame with B's cyan rover and A's magenta beacon: two rovers. (A single frame
+        # can miss A's beacon for an instant, while A's episode resets.)
+        rgb = operator.canvas_rgb()
+        return cyan_pixels(rgb) > before + 15 and canvas_report(rgb)["rover_pixels"] >= 20
+
+    operator.wait_for(both_rovers, timeout=60, what="B's cyan rover beside A's magenta one on the canvas")
     # The card accumulates paired episodes (A* on scene1 small ends one every few seconds).
     operator.wait_for(lambda: re.search(r"success\s+\d+/[1-9]", operator.panel_text()), timeout=90,
                       what="the first paired episode on the card")
