@@ -69,8 +69,8 @@ def test_the_ab_view_shows_two_rovers_and_the_shared_card(operator, browser, lab
     operator.wait_text("A/B on the same tasks", timeout=30)
 
     def both_rovers() -> bool:
-        # One frame with B's cyan rover and A's magenta beacon: two rovers. (A single frame
-        # can miss A's beacon for an instant, while A's episode resets.)
+        # One frame with B's cyan rover and A's magenta beacon: two rovers. (One frame read
+        # alone once showed no beacon in CI; the cause was not found.)
         rgb = operator.canvas_rgb()
         return cyan_pixels(rgb) > before + 15 and canvas_report(rgb)["rover_pixels"] >= 20
 
