@@ -6,8 +6,8 @@ spec:
   preset: fast
   network: null
   n_envs: null
-  seed: 22
-  out: runs/r19cam-s2p
+  seed: 23
+  out: runs/r19cam-s13
   mode: physics
   small: false
   promote_at: 0.9
@@ -29,18 +29,18 @@ spec:
     clip_range: 0.1
     separate_networks: true
     normalize_reward: true
-  init: runs/r19cam-s2k
+  init: assets/intermediate/r19cam
   bc_episodes: 0
   bc_noise: 0.2
   bc_epochs: 4
   bc_expert: astar
   dagger_iters: 0
   command: lunar-demo train --algo ppo --stages scene2 --timesteps 700000 --preset
-    fast --seed 22 --out runs/r19cam-s2p --mode physics --promote-at 0.9 --window
+    fast --seed 23 --out runs/r19cam-s13 --mode physics --promote-at 0.9 --window
     50 --new-map-every 10 --checkpoint-every 20000 --checkpoint-every-s 600 --set
     depth.mount_height_m=1.0 --set depth.tilt_deg=35 --hp ent_coef=0 --hp n_steps=2048
     --hp actor_lr=1e-4 --hp critic_lr=1e-4 --hp clip_range=0.1 --hp separate_networks=true
-    --hp normalize_reward=true --init runs/r19cam-s2k
+    --hp normalize_reward=true --init assets/intermediate/r19cam
   device: auto
   torch_threads: 2
 preset:
@@ -181,11 +181,11 @@ stages:
     connected_task_slope_deg: 15.0
     new_map_every: 10
     state_attitude: false
-git_revision: b0c3d2e
+git_revision: 41f4a14
 command: lunar-demo train --algo ppo --stages scene2 --timesteps 700000 --preset fast
-  --seed 22 --out runs/r19cam-s2p --mode physics --promote-at 0.9 --window 50 --new-map-every
+  --seed 23 --out runs/r19cam-s13 --mode physics --promote-at 0.9 --window 50 --new-map-every
   10 --checkpoint-every 20000 --checkpoint-every-s 600 --set depth.mount_height_m=1.0
   --set depth.tilt_deg=35 --hp ent_coef=0 --hp n_steps=2048 --hp actor_lr=1e-4 --hp
   critic_lr=1e-4 --hp clip_range=0.1 --hp separate_networks=true --hp normalize_reward=true
-  --init runs/r19cam-s2k
+  --init assets/intermediate/r19cam
 python: 3.11.7
