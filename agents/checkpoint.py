@@ -82,13 +82,32 @@ def write_checkpoint(model, vec, out: Path, state: TrainState, extra_wall: float
     atomic_write_text(tmp / "state.json", json.dumps(d, indent=2) + "\n")
     _fsync_dir(tmp)
     cur, prev = out / CHECKPOINT, out / PREVIOUS
-    if cur.exists():
-        if prev.exists():
-            shutil.rmtree(prev)
-        os.replace(cur, prev)
-    os.replace(tmp, cur)
+    if cur.exists() and _timesteps_of(cur) == state.timesteps:
+        # The same point in training saved again (a stop that lands on a periodic
+        # checkpoint): replace it, and keep checkpoint.prev as the earlier one, so the
+        # two kept checkpoints stay two different points to fall back between.
+        old = out / f".checkpoint-{os.getpid()}.old"
+        if old.exists():
+            shutil.rmtree(old)
+        os.replace(cur, old)
+        os.replace(tmp, cur)
+        shutil.rmtree(old)
+    else:
+        if cur.exists():
+            if prev.exists():
+                shutil.rmtree(prev)
+            os.replace(cur, prev)
+        os.replace(tmp, cur)
     _fsync_dir(out)
     write_state(out, state, extra_wall=extra_wall)
+
+
+def _timesteps_of(ck: Path) -> Optional[int]:
+    """The timesteps a checkpoint folder's ``state.json`` records (None if unreadable)."""
+    try:
+        return int(json.loads((ck / "state.json").read_text())["timesteps"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
 
 
 def _checkpoint_problem(ck: Path, legacy_state: Optional[Path] = None) -> tuple[Optional[str], Optional[TrainState]]:

@@ -84,6 +84,29 @@ def test_a_broken_newest_checkpoint_resumes_from_the_previous_one_and_says_so(tm
     _monotone_episodes(out)
 
 
+def test_saving_the_same_step_again_keeps_the_earlier_checkpoint_as_prev(tmp_path):
+    """A stop that lands on a periodic checkpoint's step (seen in CI: both at 768) must not
+    turn checkpoint.prev into a copy of checkpoint: the fallback must stay an earlier point."""
+    from lunar_demo.agents.checkpoint import write_checkpoint
+    from lunar_demo.agents.train_spec import TrainState
+
+    class Model:  # what write_checkpoint needs of an SB3 model: save(file)
+        def __init__(self, tag: bytes):
+            self.tag = tag
+
+        def save(self, f):
+            f.write(self.tag)
+
+    for steps, tag in ((256, b"a"), (512, b"b"), (512, b"c")):
+        write_checkpoint(Model(tag), None, tmp_path, TrainState(timesteps=steps))
+    assert _state(tmp_path / "checkpoint")["timesteps"] == 512
+    assert (tmp_path / "checkpoint" / "model.zip").read_bytes() == b"c"  # the newer save of step 512
+    assert _state(tmp_path / "checkpoint.prev")["timesteps"] == 256
+    assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".checkpoint")]  # no leftovers
+    write_checkpoint(Model(b"d"), None, tmp_path, TrainState(timesteps=768))
+    assert _state(tmp_path / "checkpoint.prev")["timesteps"] == 512
+
+
 @pytest.mark.parametrize("fault", ["truncated", "missing"])
 def test_no_intact_checkpoint_exits_2_with_one_paragraph(tmp_path, fault):
     out = tmp_path / "run"
