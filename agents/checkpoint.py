@@ -82,22 +82,17 @@ def write_checkpoint(model, vec, out: Path, state: TrainState, extra_wall: float
     atomic_write_text(tmp / "state.json", json.dumps(d, indent=2) + "\n")
     _fsync_dir(tmp)
     cur, prev = out / CHECKPOINT, out / PREVIOUS
-    if cur.exists() and _timesteps_of(cur) == state.timesteps:
-        # The same point in training saved again (a stop that lands on a periodic
-        # checkpoint): replace it, and keep checkpoint.prev as the earlier one, so the
-        # two kept checkpoints stay two different points to fall back between.
-        old = out / f".checkpoint-{os.getpid()}.old"
-        if old.exists():
-            shutil.rmtree(old)
-        os.replace(cur, old)
-        os.replace(tmp, cur)
-        shutil.rmtree(old)
-    else:
-        if cur.exists():
-            if prev.exists():
-                shutil.rmtree(prev)
-            os.replace(cur, prev)
-        os.replace(tmp, cur)
+    # A stop that lands on a periodic checkpoint's step saves the same point again: that
+    # one is replaced, and checkpoint.prev stays the earlier point to fall back to.
+    same_step = cur.exists() and _timesteps_of(cur) == state.timesteps
+    aside = out / f".checkpoint-{os.getpid()}.old" if same_step else prev
+    if cur.exists():
+        if aside.exists():
+            shutil.rmtree(aside)
+        os.replace(cur, aside)
+    os.replace(tmp, cur)
+    if same_step:
+        shutil.rmtree(aside)
     _fsync_dir(out)
     write_state(out, state, extra_wall=extra_wall)
 
