@@ -55,6 +55,10 @@ class PPOPreset:
     # Potential-based reward shaping from the true map: facing steep ground within 3 m
     # costs, turning away pays (agents/aux_hazard.py, HazardLabels); 0 turns it off.
     hazard_shaping: float = 0.0  # [-] weight of the potential Φ = −w·(hazard straight ahead, 0–1)
+    # On steps where the local-seen planner (what the last 4 frames returned) reads the way
+    # ahead as blocked and an open heading exists, the auxiliary phase raises the policy's
+    # probability of turning to the planner's side (agents/aux_hazard.py); 0 turns it off.
+    guide_turn: float = 0.0  # [-] weight of −log P(turn to the planner's side) on those steps
 
 
 @dataclass(frozen=True)
@@ -140,8 +144,9 @@ class DualLrPPO(HazardAuxMixin, PPO):
     """PPO whose learning-rate schedule is scaled per parameter group (actor vs critic),
     with the optional auxiliary hazard phase (``aux_hazard`` > 0, :class:`HazardAuxMixin`)."""
 
-    def __init__(self, *args: Any, aux_hazard: float = 0.0, **kwargs: Any) -> None:
+    def __init__(self, *args: Any, aux_hazard: float = 0.0, guide_turn: float = 0.0, **kwargs: Any) -> None:
         self.aux_hazard = float(aux_hazard)  # read by _setup_model, which PPO's __init__ calls
+        self.guide_turn = float(guide_turn)
         super().__init__(*args, **kwargs)
 
     def _update_learning_rate(self, optimizers) -> None:
@@ -172,7 +177,8 @@ def make_model(algo: str, cfg, env, seed: int, tensorboard_log: str | None = Non
             DualLrActorCriticPolicy, env, learning_rate=cfg.critic_lr, n_steps=cfg.n_steps,
             batch_size=cfg.batch_size, n_epochs=cfg.n_epochs, gamma=cfg.gamma, gae_lambda=cfg.gae_lambda,
             clip_range=cfg.clip_range, ent_coef=cfg.ent_coef, vf_coef=cfg.vf_coef,
-            max_grad_norm=cfg.max_grad_norm, policy_kwargs=policy_kwargs, aux_hazard=cfg.aux_hazard, **common,
+            max_grad_norm=cfg.max_grad_norm, policy_kwargs=policy_kwargs, aux_hazard=cfg.aux_hazard,
+            guide_turn=cfg.guide_turn, **common,
         )
     if algo == "dqn":
         policy_kwargs = dict(features_extractor_class=extractor, features_extractor_kwargs=fx_kwargs,

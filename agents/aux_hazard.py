@@ -22,6 +22,18 @@ action logits are read from.
   ``--resume`` and never shipped (``policy.pt`` holds the policy only).
 
 ``--hp aux_hazard=1`` turns it on; 0 (every preset's value) is PPO unchanged.
+``--hp guide_turn=W`` (session 14) adds a targeted imitation term to the same phase. A shadow
+trace of a trained agent (docs/results/failure_diag.py) found that in 13 of its 14 warned
+failures, the ``local-seen`` planner, knowing only what the last 4 depth frames and lidar
+scans returned, had read the way straight ahead as blocked for 7–33 steps while an open
+heading existed, and the policy kept driving. :class:`HazardLabels` with ``guide=True`` adds
+``obs["guide"]``: on such steps the side (+1 left, −1 right) that planner would turn to, else
+0. The phase then raises the policy's probability of turning to that side on those steps
+only (−log of the summed probability of the actions turning that way, weight ``guide_turn``),
+and holds it (KL) on every other step. The labels come from the policy's own frames, so they
+are ones its observation can explain (DAgger on every step of the privileged ``local``
+planner, whose choices among headings 5° apart the sensors cannot explain, cut greedy success
+to 28 %; README, ablations).
 ``--hp hazard_shaping=W`` uses the same map signal differently: as potential-based reward
 shaping in :class:`HazardLabels` (no labels, no head; session 8's run 13).
 """
@@ -36,6 +48,10 @@ import numpy as np
 
 #: The observation key of the labels; training envs only.
 HAZARD_KEY = "hazard"
+#: The observation key of the turn guidance (``guide_turn``); training envs only.
+GUIDE_KEY = "guide"
+#: Keys no extractor reads and no saved agent's observation space holds.
+TRAINING_KEYS = (HAZARD_KEY, GUIDE_KEY)
 #: [-] weight of the KL(before ‖ after) term that keeps the policy's actions in the aux phase (PPG's β_clone).
 CLONE_WEIGHT = 1.0
 #: [-] the head's learning rate over the actor's: at the actor's rate and one pass per rollout,
@@ -45,8 +61,8 @@ HEAD_LR_SCALE = 10.0
 
 def agent_space(space: gym.Space) -> gym.Space:
     """The observation space an agent acts on: ``space`` without the training-only labels."""
-    if isinstance(space, gym.spaces.Dict) and HAZARD_KEY in space.spaces:
-        return gym.spaces.Dict({k: v for k, v in space.spaces.items() if k != HAZARD_KEY})
+    if isinstance(space, gym.spaces.Dict) and any(k in space.spaces for k in TRAINING_KEYS):
+        return gym.spaces.Dict({k: v for k, v in space.spaces.items() if k not in TRAINING_KEYS})
     return space
 
 
@@ -71,11 +87,14 @@ class HazardLabels(gym.Wrapper):
       turning towards a crater wall 3 m off costs at once, turning away from it pays at
       once, instead of one attitude penalty 2 steps (0.4 m) after the wall is reached.
       ``info["shaping"]`` holds F, so the episode log can record the env's own reward.
+    * ``guide`` (the ``guide_turn`` term's): adds ``obs["guide"]`` (float32, shape (1,)):
+      :func:`guide_label` of the ``local-seen`` planner's decision, which knows only the
+      cells the env's last ``depth.stack`` depth frames and lidar scans returned.
     """
 
     def __init__(self, env: gym.Env, cfg: Any = None, *, labels: bool = True, shaping: float = 0.0,
-                 gamma: float = 0.99) -> None:
-        from .baselines import LocalPlannerConfig
+                 gamma: float = 0.99, guide: bool = False) -> None:
+        from .baselines import LocalPlannerConfig, SeenLocalPlannerAgent
 
         super().__init__(env)
         self.cfg = cfg or LocalPlannerConfig()
@@ -83,9 +102,14 @@ class HazardLabels(gym.Wrapper):
         self.shaping = float(shaping)
         self.gamma = float(gamma)
         self._ahead = 0.0
+        self._seen = SeenLocalPlannerAgent(self.cfg) if guide else None
+        spaces = dict(env.observation_space.spaces)
         if self.with_labels:
-            box = gym.spaces.Box(0.0, 1.0, (n_labels(self.cfg),), dtype=np.float32)
-            self.observation_space = gym.spaces.Dict({**env.observation_space.spaces, HAZARD_KEY: box})
+            spaces[HAZARD_KEY] = gym.spaces.Box(0.0, 1.0, (n_labels(self.cfg),), dtype=np.float32)
+        if guide:
+            spaces[GUIDE_KEY] = gym.spaces.Box(-1.0, 1.0, (1,), dtype=np.float32)
+        if self.with_labels or guide:
+            self.observation_space = gym.spaces.Dict(spaces)
 
     def _decision(self):
         from .baselines import local_decision
@@ -97,10 +121,16 @@ class HazardLabels(gym.Wrapper):
         return (~(d.max_slope_deg <= self.cfg.max_slope_deg)).astype(np.float32)  # inf (off the map) is a hazard
 
     def _observe(self, obs: dict, decision) -> dict:
-        return {**obs, HAZARD_KEY: self.labels(decision)} if self.with_labels else obs
+        out = {**obs, HAZARD_KEY: self.labels(decision)} if self.with_labels else obs
+        if self._seen is not None:
+            out = {**out, GUIDE_KEY: np.array([guide_label(self._seen.decide(self.env), self.cfg.max_slope_deg)],
+                                                  np.float32)}
+        return out
 
     def reset(self, **kwargs: Any):
         obs, info = self.env.reset(**kwargs)
+        if self._seen is not None:
+            self._seen.reset(self.env)
         d = self._decision()
         self._ahead = hazard_ahead(d)
         return self._observe(obs, d), info
@@ -131,6 +161,22 @@ def hazard_ahead(decision) -> float:
     return 1.0 if not math.isfinite(worst) else float(min(max((worst - lo) / (hi - lo), 0.0), 1.0))
 
 
+def guide_label(decision, max_slope_deg: float = 15.0) -> float:
+    """The side to turn to (+1 left, −1 right) when ``decision``'s corridor straight ahead is
+    blocked (steeper than the planner's ``max_slope_deg``) and some candidate heading is open; else 0."""
+    ahead = int(np.argmin(np.abs(decision.offsets_rad)))
+    if not decision.feasible or decision.max_slope_deg[ahead] <= max_slope_deg or decision.heading_err_rad == 0.0:
+        return 0.0
+    return float(np.sign(decision.heading_err_rad))
+
+
+def turn_sides():
+    """(n_actions,) the sign of each Table-1 action's turn rate (+1 left, 0 straight, −1 right)."""
+    from lunar_env.env import ACTIONS
+
+    return np.sign([w for _, w in ACTIONS]).astype(np.float32)
+
+
 def auc(scores, labels) -> float:
     """Area under the ROC curve of ``scores`` for 0/1 ``labels`` (rank statistic; nan with one class)."""
     import torch as th
@@ -148,34 +194,45 @@ class HazardAuxMixin:
     """The auxiliary phase for an SB3 PPO subclass (``class X(HazardAuxMixin, PPO)``).
 
     ``aux_hazard`` > 0 with ``obs["hazard"]`` in the observation space builds the head;
-    otherwise the class is PPO unchanged (and loads every checkpoint saved before).
+    ``guide_turn`` > 0 with ``obs["guide"]`` adds the turn-guidance term; with neither the
+    class is PPO unchanged (and loads every checkpoint saved before).
     """
 
     aux_hazard: float = 0.0
+    guide_turn: float = 0.0
     aux_head = None
     aux_optimizer = None
+
+    def _aux_terms(self) -> tuple[bool, bool]:
+        """(head, guide): which terms the phase has, given the weights and the observation space."""
+        space = self.observation_space
+        keys = space.spaces if isinstance(space, gym.spaces.Dict) else {}
+        return self.aux_hazard > 0 and HAZARD_KEY in keys, self.guide_turn > 0 and GUIDE_KEY in keys
 
     def _setup_model(self) -> None:
         super()._setup_model()
         self.aux_head = self.aux_optimizer = None
-        space = self.observation_space
-        if not (self.aux_hazard > 0 and isinstance(space, gym.spaces.Dict) and HAZARD_KEY in space.spaces):
+        head, guide = self._aux_terms()
+        if not (head or guide):
             return
         import torch as th
 
         p = self.policy
-        self.aux_head = th.nn.Linear(p.mlp_extractor.latent_dim_pi, space[HAZARD_KEY].shape[0]).to(self.device)
+        if head:
+            self.aux_head = th.nn.Linear(p.mlp_extractor.latent_dim_pi, self.observation_space[HAZARD_KEY].shape[0]
+                                         ).to(self.device)
         held = (p.mlp_extractor.value_net, p.value_net) if p.share_features_extractor else ()
         params = {id(x): x for m in (p.pi_features_extractor, p.mlp_extractor.policy_net, p.action_net, *held)
                   for x in m.parameters()}
         lr = self.lr_schedule(1.0) * float(getattr(p, "actor_lr_scale", 1.0))
-        self.aux_optimizer = th.optim.Adam([{"params": list(params.values()), "lr": lr},
-                                            {"params": list(self.aux_head.parameters()), "lr": lr * HEAD_LR_SCALE}])
+        groups = [{"params": list(params.values()), "lr": lr}]
+        if head:
+            groups.append({"params": list(self.aux_head.parameters()), "lr": lr * HEAD_LR_SCALE})
+        self.aux_optimizer = th.optim.Adam(groups)
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         names, other = super()._get_torch_save_params()
-        if self.aux_head is not None:
-            names = [*names, "aux_head", "aux_optimizer"]
+        names = [*names, *(k for k in ("aux_head", "aux_optimizer") if getattr(self, k) is not None)]
         return names, other
 
     def _excluded_save_params(self) -> list[str]:
@@ -183,7 +240,7 @@ class HazardAuxMixin:
 
     def train(self) -> None:
         super().train()
-        if self.aux_head is not None:
+        if self.aux_optimizer is not None:
             self.aux_phase()
 
     def _heads(self, obs):
@@ -197,7 +254,7 @@ class HazardAuxMixin:
         if p.share_features_extractor:
             values = p.value_net(p.mlp_extractor.forward_critic(features))
         latent = p.mlp_extractor.forward_actor(features)
-        return p.action_net(latent), self.aux_head(latent), values
+        return p.action_net(latent), (self.aux_head(latent) if self.aux_head is not None else None), values
 
     def _snapshot(self, buf, n: int):
         """The policy's log-probabilities, values and aux logits over the whole buffer, without gradients."""
@@ -210,38 +267,59 @@ class HazardAuxMixin:
             for idx in np.array_split(np.arange(n), max(1, n // 512)):
                 logits, aux, v = self._heads(buf._get_samples(idx).observations)
                 logp.append(F.log_softmax(logits, -1))
-                auxs.append(aux)
+                auxs.append(aux if aux is not None else th.zeros(len(idx), 0, device=logits.device))
                 vals.append(v.flatten() if v is not None else th.zeros(len(idx), device=logits.device))
         self.policy.set_training_mode(True)
         return th.cat(logp), th.cat(vals), th.cat(auxs)
 
     def aux_phase(self) -> dict[str, float]:
-        """``n_epochs`` passes over the rollout in minibatches: the head learns the labels while the
-        policy is held to its pre-phase actions (KL) and, with a shared extractor, the critic
-        to its pre-phase values (squared error over their variance). Returns and logs the
-        phase's means, the head's AUC over the buffer after the phase, and the drift the phase
-        left: KL and relative value change over the buffer."""
+        """``n_epochs`` passes over the rollout in minibatches: the head learns the labels and
+        the guided steps' policy turns to the guide's side, while the policy is held to its
+        pre-phase actions (KL; with the guide, on the unguided steps) and, with a shared
+        extractor, the critic to its pre-phase values (squared error over their variance).
+        Returns and logs the phase's means, the head's AUC over the buffer after the phase,
+        the share of guided steps whose most likely action turns to the guide's side before
+        and after it, and the drift the phase left: KL and relative value change over the buffer."""
         import torch as th
         import torch.nn.functional as F
 
+        head, guide = self.aux_head is not None, self._aux_terms()[1]
         buf = self.rollout_buffer
         n = buf.buffer_size * buf.n_envs
         if not buf.generator_ready:
             next(buf.get(n))  # flattens the buffer's arrays in place
         old, old_v, _ = self._snapshot(buf, n)
         v_scale = float(old_v.var()) + 1e-8
-        sums = {"bce": 0.0, "positive": 0.0}
+        sides = th.as_tensor(turn_sides(), device=old.device)
+        sums = dict.fromkeys((["bce", "positive"] if head else []) + (["guide_nll", "guided"] if guide else []), 0.0)
         batches = 0
         order = [idx for _ in range(self.n_epochs)  # as many passes as PPO's own update makes
                  for idx in np.array_split(np.random.permutation(n), max(1, n // self.batch_size))]
         for idx in order:
             obs = buf._get_samples(idx).observations
             logits, aux, values = self._heads(obs)
-            target = obs[HAZARD_KEY]
+            logp = F.log_softmax(logits, -1)
             at = th.as_tensor(idx, device=old.device)
-            bce = F.binary_cross_entropy_with_logits(aux, target)
-            kl = (old[at].exp() * (old[at] - F.log_softmax(logits, -1))).sum(-1).mean()
-            loss = self.aux_hazard * bce + CLONE_WEIGHT * kl
+            kl_each = (old[at].exp() * (old[at] - logp)).sum(-1)
+            loss = 0.0
+            if head:
+                target = obs[HAZARD_KEY]
+                bce = F.binary_cross_entropy_with_logits(aux, target)
+                loss = loss + self.aux_hazard * bce
+                sums["bce"] += bce.item()
+                sums["positive"] += float(target.mean())
+            if guide:
+                g = obs[GUIDE_KEY].reshape(-1)
+                m = g != 0
+                kl_each = kl_each[~m]
+                if m.any():
+                    toward = sides[None, :] == g[m][:, None]
+                    nll = -th.logsumexp(logp[m].masked_fill(~toward, -math.inf), -1).mean()
+                    loss = loss + self.guide_turn * nll
+                    sums["guide_nll"] += nll.item()
+                sums["guided"] += float(m.float().mean())
+            if len(kl_each):
+                loss = loss + CLONE_WEIGHT * kl_each.mean()
             if values is not None:
                 loss = loss + CLONE_WEIGHT * F.mse_loss(values.flatten(), old_v[at]) / v_scale
             self.aux_optimizer.zero_grad()
@@ -249,13 +327,17 @@ class HazardAuxMixin:
             th.nn.utils.clip_grad_norm_([x for g in self.aux_optimizer.param_groups for x in g["params"]],
                                         self.max_grad_norm)
             self.aux_optimizer.step()
-            sums["bce"] += bce.item()
-            sums["positive"] += float(target.mean())
             batches += 1
         out = {k: v / max(batches, 1) for k, v in sums.items()}
         new, new_v, aux_all = self._snapshot(buf, n)
-        labels = th.as_tensor(buf.observations[HAZARD_KEY].reshape(n, -1), device=aux_all.device)
-        out["auc"] = auc(aux_all.flatten(), labels.flatten())
+        if head:
+            labels = th.as_tensor(buf.observations[HAZARD_KEY].reshape(n, -1), device=aux_all.device)
+            out["auc"] = auc(aux_all.flatten(), labels.flatten())
+        if guide:
+            g = th.as_tensor(buf.observations[GUIDE_KEY].reshape(n), device=old.device)
+            m = g != 0
+            for name, lp in (("agree_before", old), ("agree_after", new)):
+                out[name] = float((sides[lp[m].argmax(-1)] == g[m]).float().mean()) if m.any() else float("nan")
         out["kl"] = float((old.exp() * (old - new)).sum(-1).mean())
         out["value_drift"] = float(((new_v - old_v) ** 2).mean()) / v_scale
         for k, v in out.items():

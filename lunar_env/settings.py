@@ -177,6 +177,9 @@ SETTINGS: tuple[Setting, ...] = (
       "weight of an auxiliary head that learns blocked headings from the true map (training only; 0: off)"),
     S("ppo.hazard_shaping", float, 0.0, 100.0, None, "-", 0.0,
       "weight of a shaping reward for facing steep ground 3 m ahead, from the true map (training only; 0: off)"),
+    S("ppo.guide_turn", float, 0.0, 100.0, None, "-", 0.0,
+      "weight of a term turning the policy, where what its frames show blocks the way ahead, to the side "
+      "the local-seen planner would take (training only; 0: off)"),
     # ---- DQN preset fields (--hp), paper values from Table 4
     S("dqn.network", str, paper="paper", help="features extractor: paper (Figure 5) or light", choices=("paper", "light")),
     S("dqn.heading_gain", float, 0.0, 100.0, None, "-", 1.0, "input gain on the state's heading error"),

@@ -10,7 +10,7 @@ import pytest
 import torch as th
 
 from lunar_demo.agents.algos import ALGO_CLASSES, make_model, preset
-from lunar_demo.agents.aux_hazard import HAZARD_KEY, HazardLabels, agent_space, auc, n_labels
+from lunar_demo.agents.aux_hazard import GUIDE_KEY, HAZARD_KEY, HazardLabels, agent_space, auc, n_labels, turn_sides
 from lunar_demo.agents.store import load_policy
 from lunar_demo.agents.train import TrainSpec, train
 from lunar_demo.curricula import make_env as stage_env
@@ -159,3 +159,86 @@ def test_the_episode_log_records_the_env_reward_without_the_shaping(tmp_path):
 def test_the_settings_table_refuses_a_negative_shaping_weight():
     with pytest.raises(ConfigError, match="hazard_shaping"):
         check_hyper("ppo", {"hazard_shaping": -1.0})
+
+
+def _guides_driving_straight_on(hm, start, goal, steps=40):
+    """obs["guide"] at each step of driving straight on, as a string: L (+1), R (−1), . (0)."""
+    from lunar_demo.agents.baselines import steer_action
+
+    env = HazardLabels(make_env(hm, mode="kinematic"), labels=False, guide=True)
+    try:
+        obs, _ = env.reset(seed=0, options={"start": start, "goal": goal})
+        assert HAZARD_KEY not in obs and env.observation_space[GUIDE_KEY].contains(obs[GUIDE_KEY])
+        out = [obs[GUIDE_KEY][0]]
+        for _ in range(steps):
+            obs, _, terminated, truncated, _ = env.step(steer_action(0.0))
+            out.append(obs[GUIDE_KEY][0])
+            if terminated or truncated:
+                break
+        return "".join({1: "L", -1: "R", 0: "."}[int(g)] for g in out)
+    finally:
+        env.close()
+
+
+def test_the_guide_turns_away_from_a_crater_the_sensors_have_seen_and_is_silent_elsewhere():
+    assert set(_guides_driving_straight_on(flat(40.0, 0.25), (0.0, 0.0, 0.0), (16.0, 0.0))) == {"."}
+    assert set(_guides_driving_straight_on(crater_map(), (3.0, 0.0, np.pi), (-16.0, 0.0))) == {"."}  # facing away
+    # the crater is centred on y = 0: passing it on the left (y > 0) the guide says turn left, on the right right
+    left = _guides_driving_straight_on(crater_map(), (0.0, 1.5, 0.0), (16.0, 1.5))
+    right = _guides_driving_straight_on(crater_map(), (0.0, -1.5, 0.0), (16.0, -1.5))
+    assert left.startswith("....") and "LLLLL" in left and "R" not in left
+    assert right.startswith("....") and "RRRRR" in right and "L" not in right
+    # inside the crater no heading is open: the guide falls silent rather than pick a side
+    assert left.endswith(".")
+
+
+def test_the_guide_term_turns_the_guided_steps_and_holds_each_phase_to_the_policy(tmp_path):
+    env = HazardLabels(stage_env("hazards", small=True), labels=False, guide=True)
+    cfg = preset("ppo", "fast", n_envs=1, n_steps=256, network="light", guide_turn=1.0)
+    model = make_model("ppo", cfg, env, seed=0, device="cpu", tensorboard_log=str(tmp_path / "tb"))
+    model.learn(256)
+    assert model.aux_head is None and model.aux_optimizer is not None  # the guide alone needs no head
+    buf = model.rollout_buffer
+    n = buf.buffer_size * buf.n_envs
+    if not buf.generator_ready:
+        next(buf.get(n))
+    sides = th.as_tensor(turn_sides())
+    with th.no_grad():
+        before = model._snapshot(buf, n)[0]
+    # guide a third of the steps to the side the policy's most likely action does not turn to
+    guided = np.random.default_rng(0).random(n) < 1 / 3
+    want = np.where(sides[before.argmax(-1)].numpy() > 0, -1.0, 1.0)
+    buf.observations[GUIDE_KEY] = np.where(guided, want, 0.0).astype(np.float32).reshape(buf.observations[GUIDE_KEY].shape)
+
+    def p_side(logp):  # mean probability of turning to the guide's side, over the guided steps
+        return float((logp.exp() * (sides[None, :] == th.as_tensor(want)[:, None])).sum(-1)[th.as_tensor(guided)].mean())
+
+    phases = [model.aux_phase() for _ in range(10)]
+    with th.no_grad():
+        after = model._snapshot(buf, n)[0]
+    assert phases[0]["agree_before"] == 0.0 and 0.25 < phases[0]["guided"] < 0.42
+    assert phases[-1]["agree_after"] > 0.6  # most guided steps now turn the guide's way
+    assert p_side(after) > p_side(before) + 0.1
+    assert phases[-1]["guide_nll"] < phases[0]["guide_nll"]
+    assert max(p["kl"] for p in phases) < 0.05  # each phase is held to the policy it started from
+    rows = (tmp_path / "aux_hazard.csv").read_text().splitlines()
+    assert rows[0].split(",") == ["timesteps", "guide_nll", "guided", "agree_before", "agree_after", "kl", "value_drift"]
+    assert len(rows) == 12  # the learn() call's phase and the ten above
+
+
+def test_a_run_with_the_guide_ships_a_policy_for_the_plain_sensors_and_resumes(tmp_path):
+    stop = threading.Event()
+    spec = _spec(tmp_path, "g", timesteps=512, hyper={"guide_turn": 1.0})
+    train(spec, progress=lambda d: stop.set() if d["timesteps"] >= 256 else None, stop=stop)
+    saved = ALGO_CLASSES["ppo"].load(tmp_path / "g" / "checkpoint" / "model.zip", device="cpu")
+    assert saved.guide_turn == 1.0 and saved.aux_head is None
+    assert saved.aux_optimizer.state_dict()["state"]  # the phase ran and its Adam moments were checkpointed
+    s = train(TrainSpec(out=str(tmp_path / "g")), resume=True)
+    assert s["done"] and s["timesteps"] >= 512
+    info = json.loads((tmp_path / "g" / "agent.json").read_text())
+    assert GUIDE_KEY not in info["observation_space"]
+    plain = stage_env("scene1", small=True)
+    agent = load_policy(tmp_path / "g", plain.observation_space, plain.action_space)
+    obs, _ = plain.reset(seed=1)
+    assert 0 <= agent.act(obs, plain) < plain.action_space.n
+    assert agent_space(HazardLabels(plain, guide=True).observation_space) == plain.observation_space
