@@ -8,6 +8,18 @@ from lunar_demo.curricula import make_env
 from lunar_demo.agents.baselines import LocalPlannerAgent, SeenLocalPlannerAgent
 from lunar_demo.agents.evaluate import run_tasks
 
+def run_and_save(env, agents, n, overrides, out):
+    """The agents on the n scene2 tasks of seed 5000; per-task terminations to ``out`` (JSON), success printed."""
+    t = time.time()
+    recs = run_tasks(env, agents, n, seed=5000, episodes_per_map=4)
+    res = {"overrides": overrides, "seconds": time.time() - t, "agents": {}}
+    for label, rs in recs.items():
+        terms = [r["termination"] for r in rs]
+        res["agents"][label] = {"success": sum(t == "goal" for t in terms) / n, "terminations": terms}
+        print(label, res["agents"][label]["success"], {k: terms.count(k) for k in set(terms)}, flush=True)
+    json.dump(res, open(out, "w"), indent=1)
+
+
 if __name__ == "__main__":
     out = sys.argv[1]
     overrides = json.loads(sys.argv[2]) if len(sys.argv) > 2 else {}
@@ -18,11 +30,4 @@ if __name__ == "__main__":
     agents = {"local": LocalPlannerAgent()} if with_local else {}
     for m in mems:
         agents[f"seen{m}"] = SeenLocalPlannerAgent(memory_steps=m)
-    t = time.time()
-    recs = run_tasks(env, agents, n, seed=5000, episodes_per_map=4)
-    res = {"overrides": overrides, "seconds": time.time() - t, "agents": {}}
-    for label, rs in recs.items():
-        terms = [r["termination"] for r in rs]
-        res["agents"][label] = {"success": sum(t == "goal" for t in terms) / n, "terminations": terms}
-        print(label, res["agents"][label]["success"], {k: terms.count(k) for k in set(terms)}, flush=True)
-    json.dump(res, open(out, "w"), indent=1)
+    run_and_save(env, agents, n, overrides, out)

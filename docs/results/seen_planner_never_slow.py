@@ -7,11 +7,12 @@ of its successful episodes and 96 % of its failed ones, while the planner on the
 (half the turn radius) when the way ahead is blocked within 1.5 m or it turns hard. This runs the 4-frame planner
 with and without that, on the tasks of `lunar-demo compare --stage scene2 --episodes N --seed 5000`.
 """
-import json, sys, time
+import json
+import sys
 
 from agents.baselines import SeenLocalPlannerAgent
-from agents.evaluate import run_tasks
 from curricula import make_env
+from seen_planner_cameras import run_and_save  # this folder is the script's sys.path[0]
 
 
 class NeverSlow:
@@ -34,11 +35,4 @@ if __name__ == "__main__":
     n = int(sys.argv[3]) if len(sys.argv) > 3 else 100
     env = make_env("scene2", mode="physics", overrides=overrides or None)
     agents = {"seen4": SeenLocalPlannerAgent(), "seen4_never_slow": NeverSlow(SeenLocalPlannerAgent())}
-    t = time.time()
-    recs = run_tasks(env, agents, n, seed=5000, episodes_per_map=4)
-    res = {"overrides": overrides, "seconds": time.time() - t, "agents": {}}
-    for label, rs in recs.items():
-        terms = [r["termination"] for r in rs]
-        res["agents"][label] = {"success": sum(t == "goal" for t in terms) / n, "terminations": terms}
-        print(label, res["agents"][label]["success"], {k: terms.count(k) for k in set(terms)}, flush=True)
-    json.dump(res, open(out, "w"), indent=1)
+    run_and_save(env, agents, n, overrides, out)
