@@ -200,7 +200,8 @@ class _SweepRun:
                  progress: Optional[Callable[[dict[str, Any]], None]]) -> None:
         self.spec, self.study, self.pool, self.jobs, self.run, self.progress = spec, study, pool, jobs, run, progress
         self.driver = {"host": socket.gethostname(), "pid": os.getpid()}
-        self.inflight: dict[int, tuple[Any, dict[str, Any], float]] = {}
+        #: trial number → (trial, its job or None before it is submitted, start time)
+        self.inflight: dict[int, tuple[Any, Optional[dict[str, Any]], float]] = {}
         self.new_left = todo["new_points"]
         self.walls: list[float] = []
         self.overheads: list[float] = []
@@ -238,6 +239,9 @@ class _SweepRun:
         if not waiting and not self.new_left:
             return False
         trial = study.ask()
+        # Registered at once: a Ctrl-C from here on (the attributes below are storage writes, slow
+        # under load) marks it failed instead of leaving it RUNNING (seen in session 14's CI).
+        self.inflight[trial.number] = (trial, None, time.perf_counter())
         params = suggest(trial, spec)
         if "seed" in trial.user_attrs:
             seed = int(trial.user_attrs["seed"])
@@ -253,7 +257,7 @@ class _SweepRun:
             trial.set_user_attr("run" if k == "out" else k, job[k])
         trial.set_user_attr("driver", self.driver)
         self.pool.submit(job)
-        self.inflight[trial.number] = (trial, job, time.perf_counter())
+        self.inflight[trial.number] = (trial, job, time.perf_counter())  # its wall time from the submit
         self.report()
         return True
 
@@ -300,7 +304,7 @@ def _restore_signals(handlers: Optional[tuple[Any, Any]]) -> None:
         signal.signal(signal.SIGTERM, handlers[1])
 
 
-def _stop_running(study, pool, inflight: dict[int, tuple[Any, dict, float]]) -> None:
+def _stop_running(study, pool, inflight: dict[int, tuple[Any, Optional[dict], float]]) -> None:
     """Ctrl-C: stop the running trials and mark them failed, ignoring further signals meanwhile."""
     from optuna.trial import TrialState
 

@@ -284,3 +284,27 @@ def test_a_sweep_stops_on_ctrl_c_and_kill_even_when_started_with_ctrl_c_ignored(
         assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
     finally:
         signal.signal(signal.SIGINT, old)
+
+
+def test_a_ctrl_c_between_asking_for_a_trial_and_submitting_it_marks_that_trial_failed(tmp_path, monkeypatch):
+    """Session 14's CI: under load a Ctrl-C landed while a new trial's attributes were being written,
+    before the driver had recorded it, and the trial stayed RUNNING."""
+    import lunar_demo.agents.sweep as sweep_mod
+
+    real = sweep_mod.make_job
+    calls = []
+
+    def interrupted_on_the_second(spec, number, params, seed):
+        calls.append(number)
+        if len(calls) == 2:
+            raise KeyboardInterrupt  # as Ctrl-C does, between study.ask() and the pool's submit
+        return real(spec, number, params, seed)
+
+    monkeypatch.setattr(sweep_mod, "make_job", interrupted_on_the_second)
+    spec = _spec(tmp_path, search={}, grid={"reward.alpha_s": [0.0, 1.0]}, seeds=1, jobs=1)
+    with pytest.raises(KeyboardInterrupt):
+        run_sweep(spec, trial_fn=fake_trial)
+    states = [t.state.name for t in optuna.load_study(study_name="s", storage=spec.storage).trials]
+    assert sorted(states) == ["COMPLETE", "FAIL"]
+    monkeypatch.setattr(sweep_mod, "make_job", real)
+    assert run_sweep(spec, trial_fn=fake_trial)["run"]["ran"] == 1  # only the interrupted point runs again
