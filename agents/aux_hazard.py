@@ -127,17 +127,22 @@ class HazardLabels(gym.Wrapper):
                                                   np.float32)}
         return out
 
+    def _true_map_decision(self):
+        """The ``local`` planner's decision on the true map, when the labels or the shaping need it
+        (the guide alone does not: it asks the seen planner, and env.step stays cheaper)."""
+        return self._decision() if self.with_labels or self.shaping > 0 else None
+
     def reset(self, **kwargs: Any):
         obs, info = self.env.reset(**kwargs)
         if self._seen is not None:
             self._seen.reset(self.env)
-        d = self._decision()
-        self._ahead = hazard_ahead(d)
+        d = self._true_map_decision()
+        self._ahead = hazard_ahead(d) if d is not None else 0.0
         return self._observe(obs, d), info
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
-        d = self._decision()
+        d = self._true_map_decision()
         if self.shaping > 0:
             ahead = 0.0 if terminated else hazard_ahead(d)
             f = self.shaping * (self._ahead - self.gamma * ahead)  # γΦ(s′) − Φ(s), Φ = −shaping·ahead
@@ -152,11 +157,15 @@ class HazardLabels(gym.Wrapper):
 SHAPING_RAMP_DEG = (10.0, 20.0)
 
 
+def slope_ahead(decision) -> float:
+    """[deg] the steepest ground on ``decision``'s corridor straight ahead (inf off the map)."""
+    return float(decision.max_slope_deg[int(np.argmin(np.abs(decision.offsets_rad)))])
+
+
 def hazard_ahead(decision) -> float:
     """How hazardous the corridor straight ahead is, in [0, 1]: its steepest ground (within
     the planner's 3 m) ramped over :data:`SHAPING_RAMP_DEG`; 1 when it leaves the map."""
-    ahead = int(np.argmin(np.abs(decision.offsets_rad)))
-    worst = float(decision.max_slope_deg[ahead])
+    worst = slope_ahead(decision)
     lo, hi = SHAPING_RAMP_DEG
     return 1.0 if not math.isfinite(worst) else float(min(max((worst - lo) / (hi - lo), 0.0), 1.0))
 
@@ -164,10 +173,9 @@ def hazard_ahead(decision) -> float:
 def guide_label(decision, max_slope_deg: float = 15.0) -> float:
     """The side to turn to (+1 left, −1 right) when ``decision``'s corridor straight ahead is
     blocked (steeper than the planner's ``max_slope_deg``) and some candidate heading is open; else 0."""
-    ahead = int(np.argmin(np.abs(decision.offsets_rad)))
-    if not decision.feasible or decision.max_slope_deg[ahead] <= max_slope_deg or decision.heading_err_rad == 0.0:
+    if not decision.feasible or slope_ahead(decision) <= max_slope_deg:
         return 0.0
-    return float(np.sign(decision.heading_err_rad))
+    return float(np.sign(decision.heading_err_rad))  # not 0: the open heading chosen is not straight ahead
 
 
 def turn_sides():
