@@ -19,7 +19,7 @@ from lunar_demo.curricula import load_stage
 
 from .checkpoint import write_checkpoint
 from .metrics import EPISODE_KEYS, EpisodeStats
-from .store import save_policy
+from .store import LIVE, atomic_write_text, save_policy
 from .train_spec import TrainSpec, TrainState
 from .vec_env import vec_normalize
 
@@ -87,7 +87,7 @@ class CurriculumCallback(BaseCallback):
             self.save_checkpoint()
         if self.spec.snapshot_every and self.state.timesteps - self.last_snapshot >= self.spec.snapshot_every:
             self.last_snapshot = self.state.timesteps
-            self.save_policy_snapshot(self.out / "live", stage)
+            self.save_policy_snapshot(self.out / LIVE, stage)
         now = time.perf_counter()
         if self.progress_fn and now - self.t_last_report > 0.5:
             self.t_last_report = now
@@ -152,14 +152,22 @@ class CurriculumCallback(BaseCallback):
             self.progress_fn({**self.report(), "event": f"promoted {old} → {new} ({self._reason})"})
 
     def save_policy_snapshot(self, folder: Path, stage: str) -> None:
+        """The policy now, as a saved agent in ``folder``, with the run's ``config.yaml``
+        beside it: eval, compare and the lab read the sensors it was trained with from it
+        (without it, an agent trained on another camera would be fed the default one)."""
         meta = {**self.meta, "stage": stage, "timesteps": self.state.timesteps,
                 "wall_s": self.state.wall_s + time.perf_counter() - self.t_start}
         save_policy(self.model, folder, self.spec.algo, self.preset_cfg, meta)
+        config = self.out / "config.yaml"
+        if config.is_file():
+            atomic_write_text(folder / "config.yaml", config.read_text(encoding="utf-8"))
 
     def save_checkpoint(self) -> None:
         self._csv_file.flush()
         write_checkpoint(self.model, self.training_env, self.out, self.state,
                          extra_wall=time.perf_counter() - self.t_start)
+        # and the policy as an agent, so a run still going (or killed) can be evaluated
+        self.save_policy_snapshot(self.out / LIVE, self.spec.stages[self.state.stage_index])
         self.last_ckpt = self.state.timesteps
         self.t_last_ckpt = time.monotonic()
 

@@ -196,10 +196,23 @@ class PolicyAgent:
         return int(action)
 
 
+#: a run's newest policy as a saved agent, written at each checkpoint (and by the lab's trainer)
+LIVE = "live"
+
+
 def read_agent_info(folder: Path) -> dict[str, Any]:
     folder = Path(folder)
     meta = folder / "agent.json"
     if not meta.is_file():
+        live = folder / LIVE / "agent.json"
+        if live.is_file():
+            try:
+                steps = f", at {int(json.loads(live.read_text(encoding='utf-8'))['timesteps']):,} steps"
+            except (OSError, ValueError, KeyError, TypeError):
+                steps = ""
+            raise AgentError(f"{folder} is a training run with no final policy yet (it is still training, or was "
+                             f"stopped before it saved one); its newest checkpoint's policy{steps} is "
+                             f"{folder / LIVE}: pass that folder instead")
         raise AgentError(f"{folder} is not a saved agent: it has no agent.json (train one with `lunar-demo train`)")
     try:
         return json.loads(meta.read_text(encoding="utf-8"))

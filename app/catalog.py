@@ -19,7 +19,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, Callable, Optional
 
-from lunar_demo.agents.store import AgentError, list_agents, read_agent_info, shipped_agents_dir
+from lunar_demo.agents.store import LIVE, AgentError, list_agents, read_agent_info, shipped_agents_dir
 
 from .bulletin import Bulletin
 
@@ -133,8 +133,8 @@ class AgentCatalog:
 
         cat.update(trial_agents(self.runs_dir))  # sweep trials: "sweep: STUDY #N" (app/sweep_lab.py)
         tr = self.trainer
-        if tr is not None and tr.status.active and (tr.run_folder() / "live" / "agent.json").is_file():
-            cat[f"training: {tr.status.run} (live)"] = ("live", tr.run_folder() / "live")
+        if tr is not None and tr.status.active and (tr.run_folder() / LIVE / "agent.json").is_file():
+            cat[f"training: {tr.status.run} (live)"] = ("live", tr.run_folder() / LIVE)
         with self._lock:
             cat.update(self._cli)
             if cat != self._cat:
@@ -268,7 +268,7 @@ class AgentCatalog:
         tr = self.trainer
         if tr is None or not tr.status.active or not tr.status.run:
             return
-        live_dir = tr.run_folder() / "live"
+        live_dir = tr.run_folder() / LIVE
         if not (live_dir / "agent.json").is_file():
             return
         label = f"training: {tr.status.run} (live)"

@@ -145,6 +145,15 @@ def test_kill_9_of_train_then_resume(tmp_path):
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == -signal.SIGKILL
+    # The killed run has no final policy; eval says where its newest checkpoint's policy is,
+    # and that folder is an agent eval can drive.
+    live = out / "live"
+    err = _one_paragraph_error(_cli("eval", "--agent", str(out), "--stage", "scene1", "--small", "--episodes", "1"))
+    at = json.loads((live / "agent.json").read_text())["timesteps"]
+    assert 0 < at <= json.loads((out / "progress.json").read_text())["timesteps"]
+    assert "no final policy yet" in err and str(live) in err and f"at {at:,} steps" in err, err
+    p = _cli("eval", "--agent", str(live), "--stage", "scene1", "--small", "--episodes", "1", "--json")
+    assert p.returncode == 0, p.stderr
     p = _cli("train", "--resume", str(out), "--json")
     assert p.returncode == 0, p.stderr
     s = json.loads(p.stdout[p.stdout.index("{"):])

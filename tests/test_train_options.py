@@ -141,6 +141,9 @@ def test_an_agent_trained_with_another_camera_sees_through_its_own_in_a_shared_e
     adapted = make_agent(str(tmp_path / "cam"), shared, greedy=True)
     assert isinstance(adapted, TrainedViewAgent) and not adapted.attitude
     assert adapted.depth_cfg == own_env.cfg.depth != shared.cfg.depth
+    # The policy as it left its stage is a saved agent too, and carries the same camera.
+    snap = make_agent(str(tmp_path / "cam" / "after_scene1"), shared, greedy=True)
+    assert isinstance(snap, TrainedViewAgent) and snap.depth_cfg == own_env.cfg.depth
     own = load_policy(tmp_path / "cam", own_env.observation_space, own_env.action_space, greedy=True)
     seen = []
     inner_act = adapted.policy.act
