@@ -8,7 +8,9 @@ of the budget is spent), and checkpoints atomically. Stage changes go through
 
 A run folder holds:
 - ``agent.json`` + ``policy.pt``: the final policy, weights only (what ships);
-- ``after_<stage>/``: the policy as it left each stage;
+- ``after_<stage>/``: the policy as it left each stage, and ``live/``: the policy at the
+  newest periodic checkpoint (to evaluate a run still going, or killed); both are saved
+  agents with the run's ``config.yaml`` beside them, so they are fed their own sensors;
 - ``checkpoint/`` (``model.zip``, ``reward_stats.pkl``, ``state.json``): the full state
   for ``--resume``, and ``checkpoint.prev/``, the one before it. A checkpoint is written
   whole into a temporary folder and then renamed into place, so a kill -9 at any moment
