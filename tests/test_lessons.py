@@ -89,9 +89,10 @@ def test_the_curriculum_lesson_shows_the_shipped_runs_training_curves():
 
     desk = LessonDesk(stages=["scene1", "hazards", "scene2", "scene3"])
     (five,) = [l for l in desk.lessons if l.number == 5]
-    assert five.figures == ("ppo_scene1", "ppo_scene2", "ppo_scene3")
-    img, caption = training_curve("ppo_scene2")
-    assert img.ndim == 3 and img.shape[2] == 3 and img.shape[1] == 440 and "assets/agents/ppo_scene2" in caption
+    # the curriculum's own line: ppo_scene1 → (runs 5-7) ppo_scene2_r7 → (runs 8, 11) ppo_scene3
+    assert five.figures == ("ppo_scene1", "ppo_scene2_r7", "ppo_scene3")
+    img, caption = training_curve("ppo_scene2_r7")
+    assert img.ndim == 3 and img.shape[2] == 3 and img.shape[1] == 440 and "assets/agents/ppo_scene2_r7" in caption
     assert training_curve("no_such_agent")[0] is None
     server = viser.ViserServer(port=0, verbose=False)
     try:

@@ -2,46 +2,35 @@ spec:
   algo: ppo
   stages:
   - scene2
-  timesteps: 98304
+  timesteps: 300000
   preset: fast
   network: null
   n_envs: null
-  seed: 25
-  out: runs/g14-guide
+  seed: 11
+  out: runs/r7-ent0-big
   mode: physics
   small: false
   promote_at: 0.9
   window: 50
   new_map_every: 10
   checkpoint_every: 20000
-  checkpoint_every_s: 600.0
   snapshot_every: 0
   max_buffer_gb: 4.0
-  overrides:
-    depth:
-      mount_height_m: 1.0
-      tilt_deg: 35
+  overrides: {}
   hyper:
     ent_coef: 0.0
     n_steps: 2048
     actor_lr: 0.0001
     critic_lr: 0.0001
     clip_range: 0.1
-    separate_networks: true
-    normalize_reward: true
-    guide_turn: 1.0
-  init: assets/intermediate/r19cam
+  init: assets/agents/ppo_scene2
   bc_episodes: 0
   bc_noise: 0.2
   bc_epochs: 4
-  bc_expert: astar
-  dagger_iters: 0
-  command: lunar-demo train --algo ppo --stages scene2 --timesteps 98304 --preset
-    fast --seed 25 --out runs/g14-guide --mode physics --promote-at 0.9 --window 50
-    --new-map-every 10 --checkpoint-every 20000 --checkpoint-every-s 600 --set depth.mount_height_m=1.0
-    --set depth.tilt_deg=35 --hp ent_coef=0 --hp n_steps=2048 --hp actor_lr=1e-4 --hp
-    critic_lr=1e-4 --hp clip_range=0.1 --hp separate_networks=true --hp normalize_reward=true
-    --hp guide_turn=1 --init assets/intermediate/r19cam
+  command: lunar-demo train --algo ppo --stages scene2 --timesteps 300000 --preset
+    fast --seed 11 --out runs/r7-ent0-big --mode physics --promote-at 0.9 --window
+    50 --new-map-every 10 --checkpoint-every 20000 --hp ent_coef=0 --hp n_steps=2048
+    --hp actor_lr=1e-4 --hp critic_lr=1e-4 --hp clip_range=0.1 --init assets/agents/ppo_scene2
   device: auto
   torch_threads: 1
 preset:
@@ -58,13 +47,8 @@ preset:
   ent_coef: 0.0
   vf_coef: 0.5
   max_grad_norm: 0.5
-  separate_networks: true
+  separate_networks: false
   heading_gain: 1.0
-  normalize_reward: true
-  ent_anneal: false
-  aux_hazard: 0.0
-  hazard_shaping: 0.0
-  guide_turn: 1.0
 stages:
   scene2:
     name: scene2
@@ -99,20 +83,6 @@ stages:
         d_min: 0.25
         d_max: 1.5
         height_ratio: 0.5
-      course:
-        length_m: 0.0
-        rotate: true
-        end_clearance_m: 3.0
-        on_line_fraction: 0.3
-        craters: 0
-        crater_d_min: 2.0
-        crater_d_max: 6.0
-        crater_offset_sd: 0.6
-        crater_gap_m: 2.0
-        rocks: 0
-        rock_d_min: 0.5
-        rock_d_max: 1.2
-        rock_offset_sd_m: 0.6
       dem_path: ''
       dem_vertical_scale: 1.0
       dem_horizontal_scale: 1.0
@@ -146,7 +116,6 @@ stages:
       wheel_max_force_n: 2.0
       skid_track_factor: 1.65
       max_accel_mps2: 1.0
-      kinematic_ramp: false
       v_max: 1.0
       omega_max: 1.0
     lidar:
@@ -166,10 +135,9 @@ stages:
       range_min_m: 0.1
       range_max_m: 10.0
       stack: 4
-      tilt_deg: 35.0
-      mount_height_m: 1.0
+      tilt_deg: 20.0
+      mount_height_m: 0.25
       mount_forward_m: 0.25
-    task: random
     goal_distance_m: 50.0
     start_radius_m: 5.0
     start_yaw_jitter_deg: 30.0
@@ -182,12 +150,9 @@ stages:
     max_spawn_slope_deg: 12.0
     connected_task_slope_deg: 15.0
     new_map_every: 10
-    state_attitude: false
-git_revision: 7645986-dirty
-command: lunar-demo train --algo ppo --stages scene2 --timesteps 98304 --preset fast
-  --seed 25 --out runs/g14-guide --mode physics --promote-at 0.9 --window 50 --new-map-every
-  10 --checkpoint-every 20000 --checkpoint-every-s 600 --set depth.mount_height_m=1.0
-  --set depth.tilt_deg=35 --hp ent_coef=0 --hp n_steps=2048 --hp actor_lr=1e-4 --hp
-  critic_lr=1e-4 --hp clip_range=0.1 --hp separate_networks=true --hp normalize_reward=true
-  --hp guide_turn=1 --init assets/intermediate/r19cam
+git_revision: 2a5a543
+command: lunar-demo train --algo ppo --stages scene2 --timesteps 300000 --preset fast
+  --seed 11 --out runs/r7-ent0-big --mode physics --promote-at 0.9 --window 50 --new-map-every
+  10 --checkpoint-every 20000 --hp ent_coef=0 --hp n_steps=2048 --hp actor_lr=1e-4
+  --hp critic_lr=1e-4 --hp clip_range=0.1 --init assets/agents/ppo_scene2
 python: 3.11.7
