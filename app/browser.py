@@ -306,9 +306,21 @@ class LabPage:
         box.press("Tab")
 
     def fill(self, label: str, text: str) -> None:
+        """Type into a text box and commit with Enter.
+
+        Viser sends a text box's value as it is typed, so the change may already have
+        removed the box (the operator token, once accepted, hides its field): then there
+        is nothing left to press Enter in, and that is not a failure.
+        """
+        from playwright.sync_api import TimeoutError as PlaywrightTimeout
+
         box = self.field(label)
         box.fill(text)
-        box.press("Enter")
+        try:
+            box.press("Enter", timeout=5000)
+        except PlaywrightTimeout:
+            if self.label(label).is_visible():
+                raise
 
     def click(self, name: str) -> None:
         self.page.get_by_role("button", name=name, exact=True).click(force=True)
