@@ -12,6 +12,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import threading
@@ -498,6 +499,7 @@ def test_a_loaded_dem_is_a_stage(tmp_path):
 def test_a_foreign_web_page_is_only_a_visitor_of_a_local_lab(session):
     """Any website open in the lecturer's browser could script a websocket to 127.0.0.1."""
     import msgspec
+    from websockets.exceptions import ConnectionClosed
     from websockets.sync.client import connect
 
     from lunar_demo.app.viewer import LabViewer
@@ -508,7 +510,12 @@ def test_a_foreign_web_page_is_only_a_visitor_of_a_local_lab(session):
         v.start()
         ws = connect(f"ws://127.0.0.1:{v.port}/", subprotocols=[f"viser-v{viser.__version__}"], max_size=None,
                      origin="http://evil.example")
-        threading.Thread(target=lambda: [ws.recv() for _ in iter(int, 1)], daemon=True).start()
+        def drain() -> None:  # read the server's messages until the socket closes
+            with contextlib.suppress(ConnectionClosed):
+                while True:
+                    ws.recv()
+
+        threading.Thread(target=drain, daemon=True).start()
         ws.send(msgspec.msgpack.encode({"type": "ViewerCameraMessage", "wxyz": [1, 0, 0, 0], "position": [0, 0, 5],
                                         "fov": 1.0, "near": 0.01, "far": 1000.0, "image_height": 600,
                                         "image_width": 800, "look_at": [0, 0, 0], "up_direction": [0, 0, 1]}))
