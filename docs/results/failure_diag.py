@@ -1,8 +1,9 @@
 """Why does a learned agent fail where a planner on the same frames does not? A per-step shadow trace.
 
-Usage: PYTHONPATH=. python docs/results/failure_diag.py AGENT OUT.json [EPISODES] [SEED]
+Usage: PYTHONPATH=. python docs/results/failure_diag.py AGENT OUT.json [EPISODES] [SEED] [STAGE] [FIRST]
 
-The agent drives the scene2 tasks of ``lunar-demo compare --stage scene2 --episodes N --seed S`` (physics,
+The agent drives the tasks of ``lunar-demo compare --stage STAGE --episodes N --seed S`` (STAGE scene2 unless
+given; FIRST > 0 starts at that task, so two processes can split one run; physics,
 4 tasks per map) in an env with the agent's own camera (from its config.yaml), greedy. At every step two
 planners that do not act are asked what they would do from the rover's state: ``local-seen`` (it knows the
 true slope of the cells the last 4 depth frames and lidar scans returned) and ``local`` (the true map 3 m
@@ -99,25 +100,27 @@ def main():
     spec, out = sys.argv[1], sys.argv[2]
     n = int(sys.argv[3]) if len(sys.argv) > 3 else 100
     seed = int(sys.argv[4]) if len(sys.argv) > 4 else 5000
+    stage = sys.argv[5] if len(sys.argv) > 5 else "scene2"
+    first = int(sys.argv[6]) if len(sys.argv) > 6 else 0  # tasks first .. first + n - 1 (split a run over processes)
     from agents.evaluate import resolve_agent_path
 
     folder = resolve_agent_path(spec)
-    probe = make_env("scene2", mode="physics")
+    probe = make_env(stage, mode="physics")
     depth = _trained_depth(folder, probe)
     overrides = {}
     if depth is not None:
         overrides = {"depth": {"mount_height_m": depth.mount_height_m, "tilt_deg": depth.tilt_deg,
                                "hfov_deg": depth.hfov_deg}}
-    env = make_env("scene2", mode="physics", overrides=overrides or None)
+    env = make_env(stage, mode="physics", overrides=overrides or None)
     agent = make_agent(spec, env, 0, greedy=True)
     seen, local = SeenLocalPlannerAgent(), LocalPlannerAgent()
     eps, t = [], time.time()
-    for k in range(n):
+    for k in range(first, first + n):
         eps.append(episode(env, agent, seen, local, seed + k, EVAL_MAP_SEED_BASE + seed + k // 4))
         e = eps[-1]
         print(k, e["stratum"], e["termination"], len(e["steps"]), flush=True)
     summary = []
-    for k, e in enumerate(eps):
+    for k, e in enumerate(eps, start=first):
         if e["termination"] == "goal":
             continue
         s = e["steps"]
@@ -133,7 +136,7 @@ def main():
                         "pitch_last": s[-1]["pitch"], "roll_last": s[-1]["roll"]})
         w = s[len(s) - ls] if ls else None
         summary[-1].update(pitch_at_warning=w["pitch"] if w else None, roll_at_warning=w["roll"] if w else None)
-    json.dump({"agent": spec, "overrides": overrides, "episodes": n, "seed": seed, "seconds": time.time() - t,
+    json.dump({"agent": spec, "stage": stage, "first_task": first, "overrides": overrides, "episodes": n, "seed": seed, "seconds": time.time() - t,
                "terminations": [e["termination"] for e in eps], "strata": [e["stratum"] for e in eps],
                "failures": summary, "contrast": contrast(eps), "traces": eps}, open(out, "w"))
     for row in summary:
