@@ -269,20 +269,30 @@ def load_for_env(folder: Path, env, greedy: bool | None = None):
     return TrainedViewAgent(pol, attitude=attitude, depth=depth)
 
 
+def _policy_inside(agent) -> Optional[PolicyAgent]:
+    """The saved policy an agent drives with, through any wrappers (``astar+``, ``flatdepth+``, its own
+    camera: ``astar-safe+ppo_scene2`` is waypoints around a :class:`TrainedViewAgent` around the policy), or None."""
+    for _ in range(8):  # a wrapper chain is a few deep; a cycle must not hang
+        if isinstance(agent, PolicyAgent):
+            return agent
+        agent = getattr(agent, "policy", None)
+        if agent is None:
+            return None
+    return None
+
+
 def stochastic_policy(agent) -> Optional[PolicyAgent]:
     """The policy whose action distribution an agent samples (PPO, also inside ``astar+NAME``), or None.
 
     DQN's arg-max Q and the planners have no action distribution to sample.
     """
-    inner = getattr(agent, "policy", agent)
-    if isinstance(inner, PolicyAgent) and inner.algo != "dqn":
-        return inner
-    return None
+    inner = _policy_inside(agent)
+    return inner if inner is not None and inner.algo != "dqn" else None
 
 
 def _actions_label(agent) -> str:
-    pol = agent if isinstance(agent, PolicyAgent) else getattr(agent, "policy", None)
-    if isinstance(pol, PolicyAgent):
+    pol = _policy_inside(agent)
+    if pol is not None:
         return "greedy" if pol.greedy else "sampled"
     return "planner"
 

@@ -181,3 +181,21 @@ def test_tasks_shared_by_workers_give_the_same_records(mode):
         assert one[key] == two[key], key
         assert one["greedy"][key] == two["greedy"][key] and one["against"][key] == two["against"][key], key
     assert one["paired"] == two["paired"]
+
+
+def test_both_actions_reach_a_policy_behind_waypoints_and_its_own_camera():
+    # ppo_scene2 was trained on another camera, so astar-safe+ppo_scene2 is waypoints around a
+    # TrainedViewAgent around the policy; --actions both once ran it greedy only, labelled "planner".
+    from lunar_demo.agents.evaluate import TrainedViewAgent, _actions_label, _variants, stochastic_policy
+    from lunar_demo.curricula import make_env as stage_env
+
+    env = stage_env("scene2", small=True, mode="kinematic")
+    try:
+        runs = _variants("astar-safe+ppo_scene2", env, 0, "both", None)
+        assert sorted(runs) == ["greedy", "sampled"]
+        assert isinstance(runs["greedy"].policy, TrainedViewAgent)
+        assert [_actions_label(runs[k]) for k in ("greedy", "sampled")] == ["greedy", "sampled"]
+        assert stochastic_policy(runs["sampled"]) is runs["sampled"].policy.policy
+        assert sorted(_variants("astar-safe", env, 0, "both", None)) == [""]  # a planner: one run
+    finally:
+        env.close()
