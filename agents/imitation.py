@@ -12,10 +12,13 @@ with probability ``noise`` a random action is driven instead, so the data holds 
 recoveries a cloned policy needs once it drifts off the expert's path. Episodes on
 which A* finds no path are dropped (the expert would only drive straight at the goal).
 
-The expert is A* (``--bc-expert astar``), or the privileged local planner
+The expert is A* (``--bc-expert astar``), the privileged local planner
 (``--bc-expert local``, agents/baselines.py), which steers by the true slope a few
 metres ahead: its turns are ones the rover's sensors can explain, where A*'s follow a
-global plan they cannot see. With ``--dagger-iters N`` (DAgger, Ross et al. 2011)
+global plan they cannot see; or that planner limited to the cells its own depth frames
+and lidar returned in the last ``depth.stack`` steps (``--bc-expert local-seen``): it
+knows no more than the policy's observation holds, so every label is one the policy
+could in principle reproduce. With ``--dagger-iters N`` (DAgger, Ross et al. 2011)
 each further round drives the policy cloned so far (the expert with probability
 β = 0.5^round), the expert labels every state the policy reached, and the policy is
 retrained on everything collected: the states a clone drifts into are the ones it
@@ -49,7 +52,7 @@ class CloneConfig:
 
     episodes: int = 0  # A* demonstration episodes (0 = no cloning)
     noise: float = 0.2  # [-] DART: chance a random action is driven instead of the expert's
-    expert: str = "astar"  # who labels the states: "astar" (whole map) or "local" (true slope a few metres ahead)
+    expert: str = "astar"  # who labels: "astar" (whole map), "local" (true slope a few metres ahead), "local-seen" (what its sensors returned)
     dagger_iters: int = 0  # further rounds that drive the clone and aggregate the expert's labels (DAgger)
     episodes_per_map: int = 5  # demonstrations per procedural map
     epochs: int = 4  # passes over the demonstrations
@@ -88,9 +91,15 @@ def _local_expert():
     return LocalPlannerAgent()
 
 
+def _seen_expert():
+    from .baselines import SeenLocalPlannerAgent
+
+    return SeenLocalPlannerAgent()
+
+
 #: Expert name → factory of an :class:`agents.agent.Agent`; one that may fail to plan
 #: says why in ``plan_error`` (the local planner never fails).
-EXPERTS: dict[str, Callable[[], Any]] = {"astar": _astar_expert, "local": _local_expert}
+EXPERTS: dict[str, Callable[[], Any]] = {"astar": _astar_expert, "local": _local_expert, "local-seen": _seen_expert}
 
 
 def collect_demonstrations(env, cfg: CloneConfig, seed: int, first: int = 0, count: Optional[int] = None,

@@ -203,22 +203,56 @@ def test_dagger_collection_drives_the_learner_and_keeps_the_experts_labels(env):
     assert (driven["actions"] != 0).mean() > 0.5
 
 
-def test_train_cli_dagger_with_the_local_expert_records_its_rounds(tmp_path):
+def _drive(env, agent, seed, map_seed):
+    obs, _ = env.reset(seed=seed, options={"map_seed": map_seed})
+    agent.reset(env, seed)
+    acts = []
+    while True:
+        a = int(agent.act(obs, env))
+        acts.append(a)
+        obs, _, term, trunc, info = env.step(a)
+        if term or trunc:
+            return acts, bool(info.get("is_success"))
+
+
+def test_the_seen_expert_labels_what_the_planner_on_its_own_sensors_drives():
+    """``--bc-expert local-seen`` labels with the planner that knows only what depth and lidar returned."""
+    from lunar_demo.agents.baselines import LocalPlannerAgent, SeenLocalPlannerAgent
+    from lunar_demo.agents.imitation import DEMO_MAP_SEED_BASE
+
+    env = stage_env("hazards", small=True)
+    try:
+        cfg = CloneConfig(episodes=2, noise=0.0, expert="local-seen", episodes_per_map=1)
+        d = collect_demonstrations(env, cfg, seed=3)
+        seen, local, done = [], [], 0
+        for k in range(2):
+            acts, ok = _drive(env, SeenLocalPlannerAgent(), 3 + k, DEMO_MAP_SEED_BASE + 3 + k)
+            seen += acts
+            done += ok
+            local += _drive(env, LocalPlannerAgent(), 3 + k, DEMO_MAP_SEED_BASE + 3 + k)[0]
+        assert d["actions"].tolist() == seen and d["successes"] == done
+        assert seen != local  # it is not the planner that sees the true map
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("expert", ["local", "local-seen"])
+def test_train_cli_dagger_with_a_local_expert_records_its_rounds(tmp_path, expert):
     out = tmp_path / "dg"
     r = runner.invoke(app, ["train", "--stages", "scene1", "--timesteps", "0", "--small", "--n-envs", "1",
-                            "--out", str(out), "--bc-episodes", "2", "--bc-epochs", "1", "--bc-expert", "local",
+                            "--out", str(out), "--bc-episodes", "2", "--bc-epochs", "1", "--bc-expert", expert,
                             "--dagger-iters", "1", "--hp", "heading_gain=10"])
     assert r.exit_code == 0, r.output
     bc = json.loads((out / "bc.json").read_text())
-    assert bc["config"]["expert"] == "local" and [x["beta"] for x in bc["rounds"]] == [1.0, 0.5]
+    assert bc["config"]["expert"] == expert and [x["beta"] for x in bc["rounds"]] == [1.0, 0.5]
     assert bc["samples"] == sum(x["steps"] for x in bc["rounds"]) and bc["episodes"] == 4
     assert (out / "dagger" / "policy.pt").is_file()  # the clone that drove round 1
-    assert "--bc-expert local --dagger-iters 1" in read_agent_info(out)["command"]
+    assert f"--bc-expert {expert} --dagger-iters 1" in read_agent_info(out)["command"]
 
 
 def test_an_unknown_expert_is_refused_before_anything_is_written(tmp_path):
     p = subprocess.run([sys.executable, "-m", "lunar_demo.app.cli", "train", "--stages", "scene1", "--small", "--timesteps", "0",
                         "--out", str(tmp_path / "x"), "--bc-episodes", "2", "--bc-expert", "oracle"],
                        capture_output=True, text=True, cwd=ROOT, timeout=300)
-    assert p.returncode == 2 and "astar, local" in p.stderr and "Traceback" not in p.stderr, p.stderr
+    assert p.returncode == 2 and "astar, local, local-seen" in p.stderr and "Traceback" not in p.stderr, p.stderr
     assert not (tmp_path / "x").exists()
