@@ -67,6 +67,13 @@ def contrast(eps):
             if blocked else None,
             "when_blocked_drove_straight": float(np.mean([x["a_turn"] == 0 for x in blocked])) if blocked else None,
         }
+        for side, sign in (("left", 1.0), ("right", -1.0)):  # the seen planner's side (+ = left)
+            wanted = [x for x in blocked if x["seen_turn"] == sign]
+            out[name][f"when_blocked_planner_turned_{side}"] = {
+                "steps": len(wanted),
+                "policy_turned_that_way": float(np.mean([x["a_turn"] == sign for x in wanted])) if wanted else None,
+                "policy_hard_turn_that_way": float(np.mean([x["a_turn"] == sign and x["a_hard"] for x in wanted]))
+                if wanted else None}
     return out
 
 
@@ -83,7 +90,7 @@ def episode(env, agent, seen, local, seed, map_seed):
         ahead = int(np.argmin(np.abs(ds.offsets_rad)))
         st = env.state_rover
         steps.append({
-            "a_turn": float(np.sign(ACTIONS[a][1])), "a_v": ACTIONS[a][0],
+            "a_turn": float(np.sign(ACTIONS[a][1])), "a_v": ACTIONS[a][0], "a_hard": abs(ACTIONS[a][1]) == 1.0,
             "seen_turn": float(np.sign(ACTIONS[ds.action][1])), "seen_blocked": bool(ds.max_slope_deg[ahead] > 15.0),
             "seen_feasible": ds.feasible,
             "true_turn": float(np.sign(ACTIONS[dl.action][1])), "true_blocked": bool(dl.max_slope_deg[ahead] > 15.0),
