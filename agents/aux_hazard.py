@@ -36,6 +36,16 @@ planner, whose choices among headings 5° apart the sensors cannot explain, cut 
 to 28 %; README, ablations).
 ``--hp hazard_shaping=W`` uses the same map signal differently: as potential-based reward
 shaping in :class:`HazardLabels` (no labels, no head; session 8's run 13).
+``--hp mirror_symmetry=W`` (session 17) needs no labels at all: the rover, its sensors and the
+task have no left or right, so a policy should act on the mirror image of what it sees as it
+acts on the original, mirrored (Yu, Turk & Liu 2018, for locomotion). The shipped camera agents
+do not: they drive by dithering between soft left and hard right (or the reverse), never
+straight, and follow a planner's "turn right" on half the steps it gives one
+(docs/results/gait_probe.py, failure_diag.py). The phase feeds each rollout step's observation
+mirrored (:func:`mirror_obs`: depth columns and lidar beams reversed, heading error, last turn
+and roll negated) and pulls the two distributions, the mirrored one re-indexed by
+:func:`mirror_actions`, toward their mean (cross-entropy to the detached mean, weight
+``mirror_symmetry``), on every step.
 """
 
 from __future__ import annotations
@@ -185,6 +195,37 @@ def turn_sides():
     return np.sign([w for _, w in ACTIONS]).astype(np.float32)
 
 
+def mirror_actions() -> list[int]:
+    """Table-1 action k → the index of its mirror image (the same speed, ω negated)."""
+    from lunar_env.env import ACTIONS
+
+    index = {(v, w): k for k, (v, w) in enumerate(ACTIONS)}
+    return [index[(v, -w if w else w)] for v, w in ACTIONS]
+
+
+def mirror_obs(obs: dict) -> dict:
+    """The observation of the mirror-image world (left and right swapped), for a batch.
+
+    ``obs`` maps keys to tensors or arrays with a leading batch axis. Depth frames are
+    (batch, stack, height, width): the columns reverse. Lidar scans reverse their beams
+    (beam k ↔ beams−1−k, the fan is symmetric: lunar_env/sensors.py). The state's heading
+    error (0) and last turn rate (3) change sign, and with ``state_attitude`` the roll (5);
+    distance and speed do not. Other keys pass through unchanged.
+    """
+    out = dict(obs)
+    flip = (lambda x: x.flip(-1)) if hasattr(obs["state"], "flip") else (lambda x: x[..., ::-1].copy())
+    if "depth" in obs:
+        out["depth"] = flip(obs["depth"])
+    if "lidar" in obs:
+        out["lidar"] = flip(obs["lidar"])
+    state = obs["state"].clone() if hasattr(obs["state"], "clone") else np.array(obs["state"], copy=True)
+    for i in (0, 3, 5):
+        if i < state.shape[-1]:
+            state[..., i] = -state[..., i]
+    out["state"] = state
+    return out
+
+
 def auc(scores, labels) -> float:
     """Area under the ROC curve of ``scores`` for 0/1 ``labels`` (rank statistic; nan with one class)."""
     import torch as th
@@ -202,12 +243,14 @@ class HazardAuxMixin:
     """The auxiliary phase for an SB3 PPO subclass (``class X(HazardAuxMixin, PPO)``).
 
     ``aux_hazard`` > 0 with ``obs["hazard"]`` in the observation space builds the head;
-    ``guide_turn`` > 0 with ``obs["guide"]`` adds the turn-guidance term; with neither the
-    class is PPO unchanged (and loads every checkpoint saved before).
+    ``guide_turn`` > 0 with ``obs["guide"]`` adds the turn-guidance term; ``mirror_symmetry`` > 0
+    the mirror term (any observation); with none the class is PPO unchanged (and loads every
+    checkpoint saved before).
     """
 
     aux_hazard: float = 0.0
     guide_turn: float = 0.0
+    mirror_symmetry: float = 0.0
     aux_head = None
     aux_optimizer = None
 
@@ -221,7 +264,7 @@ class HazardAuxMixin:
         super()._setup_model()
         self.aux_head = self.aux_optimizer = None
         head, guide = self._aux_terms()
-        if not (head or guide):
+        if not (head or guide or self.mirror_symmetry > 0):
             return
         import torch as th
 
@@ -280,6 +323,22 @@ class HazardAuxMixin:
         self.policy.set_training_mode(True)
         return th.cat(logp), th.cat(vals), th.cat(auxs)
 
+    def _mirror_agreement(self, buf, n: int, perm) -> float:
+        """Share of the buffer's steps whose most likely action, mirrored, is the most likely action on
+        the mirrored observation (1 for a mirror-symmetric policy)."""
+        import torch as th
+
+        agree = 0
+        self.policy.set_training_mode(False)
+        with th.no_grad():
+            for idx in np.array_split(np.arange(n), max(1, n // 512)):
+                obs = buf._get_samples(idx).observations
+                a = self._heads(obs)[0].argmax(-1)
+                b = self._heads(mirror_obs(obs))[0].argmax(-1)
+                agree += int((perm[a] == b).sum())
+        self.policy.set_training_mode(True)
+        return agree / max(n, 1)
+
     def aux_phase(self) -> dict[str, float]:
         """``n_epochs`` passes over the rollout in minibatches: the head learns the labels and
         the guided steps' policy turns to the guide's side, while the policy is held to its
@@ -292,6 +351,7 @@ class HazardAuxMixin:
         import torch.nn.functional as F
 
         head, guide = self.aux_head is not None, self._aux_terms()[1]
+        mirror = self.mirror_symmetry > 0
         buf = self.rollout_buffer
         n = buf.buffer_size * buf.n_envs
         if not buf.generator_ready:
@@ -299,7 +359,11 @@ class HazardAuxMixin:
         old, old_v, _ = self._snapshot(buf, n)
         v_scale = float(old_v.var()) + 1e-8
         sides = th.as_tensor(turn_sides(), device=old.device)
-        sums = dict.fromkeys((["bce", "positive"] if head else []) + (["guide_nll", "guided"] if guide else []), 0.0)
+        perm = th.as_tensor(mirror_actions(), device=old.device)
+        sums = dict.fromkeys((["bce", "positive"] if head else []) + (["guide_nll", "guided"] if guide else [])
+                             + (["mirror_js"] if mirror else []), 0.0)
+        if mirror:
+            sums["mirror_agree_before"] = self._mirror_agreement(buf, n, perm)
         batches = 0
         order = [idx for _ in range(self.n_epochs)  # as many passes as PPO's own update makes
                  for idx in np.array_split(np.random.permutation(n), max(1, n // self.batch_size))]
@@ -326,6 +390,14 @@ class HazardAuxMixin:
                     loss = loss + self.guide_turn * nll
                     sums["guide_nll"] += nll.item()
                 sums["guided"] += float(m.float().mean())
+            if mirror:
+                mlogits = self._heads(mirror_obs(obs))[0]
+                mlogp = F.log_softmax(mlogits, -1)[:, perm]  # [:, a]: log π(mirror of a | mirrored obs)
+                mean = 0.5 * (logp.exp() + mlogp.exp()).detach()
+                ce = -(mean * logp).sum(-1).mean() - (mean * mlogp).sum(-1).mean()
+                loss = loss + self.mirror_symmetry * ce
+                ent = -(mean * mean.clamp_min(1e-12).log()).sum(-1).mean()
+                sums["mirror_js"] += 0.5 * (ce.item() - 2 * ent.item())  # Jensen-Shannon divergence [nats]
             if len(kl_each):
                 loss = loss + CLONE_WEIGHT * kl_each.mean()
             if values is not None:
@@ -337,6 +409,9 @@ class HazardAuxMixin:
             self.aux_optimizer.step()
             batches += 1
         out = {k: v / max(batches, 1) for k, v in sums.items()}
+        if mirror:
+            out["mirror_agree_before"] = sums["mirror_agree_before"]
+            out["mirror_agree_after"] = self._mirror_agreement(buf, n, perm)
         new, new_v, aux_all = self._snapshot(buf, n)
         if head:
             labels = th.as_tensor(buf.observations[HAZARD_KEY].reshape(n, -1), device=aux_all.device)

@@ -180,6 +180,9 @@ SETTINGS: tuple[Setting, ...] = (
     S("ppo.guide_turn", float, 0.0, 100.0, None, "-", 0.0,
       "weight of a term turning the policy, where what its frames show blocks the way ahead, to the side "
       "the local-seen planner would take (training only; 0: off)"),
+    S("ppo.mirror_symmetry", float, 0.0, 100.0, None, "-", 0.0,
+      "weight of a term pulling the policy on each step's mirror image (depth and lidar flipped, heading error "
+      "and turn negated) toward the mirrored policy (training only; 0: off)"),
     # ---- DQN preset fields (--hp), paper values from Table 4
     S("dqn.network", str, paper="paper", help="features extractor: paper (Figure 5) or light", choices=("paper", "light")),
     S("dqn.heading_gain", float, 0.0, 100.0, None, "-", 1.0, "input gain on the state's heading error"),

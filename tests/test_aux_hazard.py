@@ -10,7 +10,8 @@ import pytest
 import torch as th
 
 from lunar_demo.agents.algos import ALGO_CLASSES, make_model, preset
-from lunar_demo.agents.aux_hazard import GUIDE_KEY, HAZARD_KEY, HazardLabels, agent_space, auc, n_labels, turn_sides
+from lunar_demo.agents.aux_hazard import (GUIDE_KEY, HAZARD_KEY, HazardLabels, agent_space, auc, mirror_actions, mirror_obs,
+                                        n_labels, turn_sides)
 from lunar_demo.agents.store import load_policy
 from lunar_demo.agents.train import TrainSpec, train
 from lunar_demo.curricula import make_env as stage_env
@@ -242,3 +243,84 @@ def test_a_run_with_the_guide_ships_a_policy_for_the_plain_sensors_and_resumes(t
     obs, _ = plain.reset(seed=1)
     assert 0 <= agent.act(obs, plain) < plain.action_space.n
     assert agent_space(HazardLabels(plain, guide=True).observation_space) == plain.observation_space
+
+
+# --------------------------------------------------------------- mirror symmetry (session 17)
+def test_mirror_actions_swap_left_and_right_at_the_same_speed():
+    from lunar_env.env import ACTIONS
+
+    perm = mirror_actions()
+    assert perm == [4, 3, 2, 1, 0, 9, 8, 7, 6, 5]
+    for k, j in enumerate(perm):
+        assert ACTIONS[j] == (ACTIONS[k][0], -ACTIONS[k][1])
+
+
+def test_the_mirrored_observation_is_what_the_sensors_return_in_the_mirror_world():
+    """Depth and lidar of a pose on rough ground, mirrored, equal those of the mirror pose on the mirrored map."""
+    from lunar_env.config import DepthConfig, LidarConfig
+    from lunar_env.sensors import DepthCamera, Lidar
+    from lunar_env.terrain import HeightMap, Provenance
+
+    from .test_sensors import rotation, rough_map
+
+    hm = rough_map(60.0, 0.25, seed=3)
+    assert np.isclose(hm.origin[1], -(hm.heights.shape[0] - 1) * hm.cell / 2)  # y = 0 is the middle row
+    mirrored = HeightMap(hm.heights[::-1].copy(), hm.cell, hm.origin, Provenance("test: mirrored", seed=3))
+    flip_y = np.diag([1.0, -1.0, 1.0])
+    cfg_d, cfg_l = DepthConfig(mount_height_m=1.0, tilt_deg=35.0), LidarConfig()
+    for x, y, yaw, pitch, roll in ((0.0, 0.0, 0.0, 0.0, 0.0), (3.0, 2.5, 0.6, 0.05, -0.08)):
+        pose = np.array([x, y, float(hm.height_at(np.array([x]), np.array([y]))[0]) + 0.3])
+        R = rotation(yaw, pitch, roll)
+        pose_m, R_m = flip_y @ pose, flip_y @ R @ flip_y  # the mirror pose: y, yaw and roll negated
+        obs, obs_m = {}, {}
+        for out, h, p, r in ((obs, hm, pose, R), (obs_m, mirrored, pose_m, R_m)):
+            cam, lidar = DepthCamera(cfg_d, h), Lidar(cfg_l, h)
+            out["depth"] = cam.frame(p, r)[None, None]
+            out["lidar"] = lidar.scan(p, r)[None, None]
+            out["state"] = np.array([[0.2, 0.9, 1.0, -0.5]], np.float32)
+        got = mirror_obs(obs)
+        close = np.isclose(got["depth"], obs_m["depth"], atol=0.02)
+        assert close.mean() > 0.99, close.mean()
+        # a few beams graze the interpolated ground, where the tracer's steps are not mirror-exact (≤ 0.15 m here)
+        assert np.isclose(got["lidar"], obs_m["lidar"], atol=0.02).mean() > 0.95
+        assert np.abs(got["lidar"] - obs_m["lidar"]).max() < 0.3
+        np.testing.assert_allclose(got["state"], [[-0.2, 0.9, 1.0, 0.5]], rtol=1e-6)
+        assert not np.allclose(got["depth"], obs["depth"], atol=0.02)  # rough ground: the flip is not a no-op
+    six = mirror_obs({"state": np.array([[0.1, 1.0, 1.0, 0.5, 0.3, -0.4]], np.float32)})["state"]
+    np.testing.assert_allclose(six, [[-0.1, 1.0, 1.0, -0.5, 0.3, 0.4]], rtol=1e-6)  # state_attitude: roll flips, pitch not
+
+
+def test_the_mirror_term_makes_a_one_sided_policy_symmetric_and_holds_each_phase_near_ppo(tmp_path):
+    env = stage_env("hazards", small=True)
+    cfg = preset("ppo", "fast", n_envs=1, n_steps=256, network="light", mirror_symmetry=1.0)
+    model = make_model("ppo", cfg, env, seed=0, device="cpu", tensorboard_log=str(tmp_path / "tb"))
+    model.learn(256)
+    assert model.aux_head is None and model.aux_optimizer is not None  # the mirror term alone needs no head
+    with th.no_grad():  # a policy with a side: soft left most likely everywhere, on a view and its mirror image
+        model.policy.action_net.bias[1] += 3.0
+    phases = [model.aux_phase() for _ in range(10)]
+    assert phases[0]["mirror_js"] > 0.3 and phases[0]["mirror_agree_before"] == 0.0
+    assert phases[-1]["mirror_js"] < 0.1 * phases[0]["mirror_js"]  # the two distributions now agree
+    assert max(p["kl"] for p in phases) < 0.05  # each phase is held to the policy it started from
+    rows = (tmp_path / "aux_hazard.csv").read_text().splitlines()
+    assert rows[0].split(",") == ["timesteps", "mirror_js", "mirror_agree_before", "mirror_agree_after", "kl",
+                                  "value_drift"]
+    plain = make_model("ppo", preset("ppo", "fast", n_envs=1, n_steps=256, network="light"), env, seed=0, device="cpu")
+    assert plain.aux_optimizer is None  # weight 0: PPO unchanged
+    env.close()
+
+
+def test_the_settings_table_refuses_a_negative_mirror_weight():
+    with pytest.raises(ConfigError, match="mirror_symmetry"):
+        check_hyper("ppo", {"mirror_symmetry": -1.0})
+
+
+def test_a_run_with_the_mirror_term_ships_a_plain_policy(tmp_path):
+    s = train(_spec(tmp_path, "m", timesteps=256, hyper={"mirror_symmetry": 1.0}))
+    assert s["done"]
+    assert "mirror_js" in (tmp_path / "m" / "aux_hazard.csv").read_text().splitlines()[0]
+    assert "mirror_symmetry: 1.0" in (tmp_path / "m" / "config.yaml").read_text()  # recorded with the run
+    plain = stage_env("scene1", small=True)
+    agent = load_policy(tmp_path / "m", plain.observation_space, plain.action_space)
+    obs, _ = plain.reset(seed=1)
+    assert 0 <= agent.act(obs, plain) < plain.action_space.n
