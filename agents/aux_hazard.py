@@ -199,8 +199,8 @@ def mirror_actions() -> list[int]:
     """Table-1 action k → the index of its mirror image (the same speed, ω negated)."""
     from lunar_env.env import ACTIONS
 
-    index = {(v, w): k for k, (v, w) in enumerate(ACTIONS)}
-    return [index[(v, -w if w else w)] for v, w in ACTIONS]
+    index = {a: k for k, a in enumerate(ACTIONS)}
+    return [index[(v, -w)] for v, w in ACTIONS]  # -0.0 == 0.0: straight maps to itself
 
 
 def mirror_obs(obs: dict) -> dict:
@@ -307,8 +307,9 @@ class HazardAuxMixin:
         latent = p.mlp_extractor.forward_actor(features)
         return p.action_net(latent), (self.aux_head(latent) if self.aux_head is not None else None), values
 
-    def _snapshot(self, buf, n: int):
-        """The policy's log-probabilities, values and aux logits over the whole buffer, without gradients."""
+    def _snapshot(self, buf, n: int, mirrored: bool = False):
+        """The policy's log-probabilities, values and aux logits over the whole buffer, without gradients
+        (``mirrored``: on each step's mirror image, :func:`mirror_obs`)."""
         import torch as th
         import torch.nn.functional as F
 
@@ -316,28 +317,19 @@ class HazardAuxMixin:
         self.policy.set_training_mode(False)
         with th.no_grad():
             for idx in np.array_split(np.arange(n), max(1, n // 512)):
-                logits, aux, v = self._heads(buf._get_samples(idx).observations)
+                obs = buf._get_samples(idx).observations
+                logits, aux, v = self._heads(mirror_obs(obs) if mirrored else obs)
                 logp.append(F.log_softmax(logits, -1))
                 auxs.append(aux if aux is not None else th.zeros(len(idx), 0, device=logits.device))
                 vals.append(v.flatten() if v is not None else th.zeros(len(idx), device=logits.device))
         self.policy.set_training_mode(True)
         return th.cat(logp), th.cat(vals), th.cat(auxs)
 
-    def _mirror_agreement(self, buf, n: int, perm) -> float:
-        """Share of the buffer's steps whose most likely action, mirrored, is the most likely action on
-        the mirrored observation (1 for a mirror-symmetric policy)."""
-        import torch as th
-
-        agree = 0
-        self.policy.set_training_mode(False)
-        with th.no_grad():
-            for idx in np.array_split(np.arange(n), max(1, n // 512)):
-                obs = buf._get_samples(idx).observations
-                a = self._heads(obs)[0].argmax(-1)
-                b = self._heads(mirror_obs(obs))[0].argmax(-1)
-                agree += int((perm[a] == b).sum())
-        self.policy.set_training_mode(True)
-        return agree / max(n, 1)
+    def _mirror_agreement(self, buf, n: int, logp, perm) -> float:
+        """Share of the buffer's steps whose most likely action under ``logp`` (a :meth:`_snapshot`),
+        mirrored, is the most likely action on the mirrored observation (1 for a symmetric policy)."""
+        mirrored = self._snapshot(buf, n, mirrored=True)[0]
+        return float((perm[logp.argmax(-1)] == mirrored.argmax(-1)).float().mean())
 
     def aux_phase(self) -> dict[str, float]:
         """``n_epochs`` passes over the rollout in minibatches: the head learns the labels and
@@ -362,8 +354,7 @@ class HazardAuxMixin:
         perm = th.as_tensor(mirror_actions(), device=old.device)
         sums = dict.fromkeys((["bce", "positive"] if head else []) + (["guide_nll", "guided"] if guide else [])
                              + (["mirror_js"] if mirror else []), 0.0)
-        if mirror:
-            sums["mirror_agree_before"] = self._mirror_agreement(buf, n, perm)
+        agree_before = self._mirror_agreement(buf, n, old, perm) if mirror else None
         batches = 0
         order = [idx for _ in range(self.n_epochs)  # as many passes as PPO's own update makes
                  for idx in np.array_split(np.random.permutation(n), max(1, n // self.batch_size))]
@@ -409,10 +400,10 @@ class HazardAuxMixin:
             self.aux_optimizer.step()
             batches += 1
         out = {k: v / max(batches, 1) for k, v in sums.items()}
-        if mirror:
-            out["mirror_agree_before"] = sums["mirror_agree_before"]
-            out["mirror_agree_after"] = self._mirror_agreement(buf, n, perm)
         new, new_v, aux_all = self._snapshot(buf, n)
+        if mirror:
+            out["mirror_agree_before"] = agree_before
+            out["mirror_agree_after"] = self._mirror_agreement(buf, n, new, perm)
         if head:
             labels = th.as_tensor(buf.observations[HAZARD_KEY].reshape(n, -1), device=aux_all.device)
             out["auc"] = auc(aux_all.flatten(), labels.flatten())
