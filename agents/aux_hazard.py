@@ -34,6 +34,14 @@ and holds it (KL) on every other step. The labels come from the policy's own fra
 are ones its observation can explain (DAgger on every step of the privileged ``local``
 planner, whose choices among headings 5° apart the sensors cannot explain, cut greedy success
 to 28 %; README, ablations).
+``--hp guide_straight=W`` (session 18) is the guide's other half. The turn guidance labels only
+turns, and the probability of driving straight on fell with it everywhere: run 19 drove straight
+on 23 % of its steps before the guided fine-tune that made ``ppo_scene2`` and on 0 % after it
+(docs/results/gait_probe.py), so the shipped agent weaves between two turns on clear ground.
+:class:`HazardLabels` with ``straight=True`` adds ``obs["guide_straight"]``: 1 on steps where
+the same ``local-seen`` planner reads the way ahead as clear and its own action is straight on
+(:func:`straight_label`), else 0; the phase raises the summed probability of the straight
+actions on those steps (weight ``guide_straight``), and holds the policy (KL) on the rest.
 ``--hp hazard_shaping=W`` uses the same map signal differently: as potential-based reward
 shaping in :class:`HazardLabels` (no labels, no head; session 8's run 13).
 ``--hp mirror_symmetry=W`` (session 17) needs no labels at all: the rover, its sensors and the
@@ -60,8 +68,10 @@ import numpy as np
 HAZARD_KEY = "hazard"
 #: The observation key of the turn guidance (``guide_turn``); training envs only.
 GUIDE_KEY = "guide"
+#: The observation key of the straight-on guidance (``guide_straight``); training envs only.
+STRAIGHT_KEY = "guide_straight"
 #: Keys no extractor reads and no saved agent's observation space holds.
-TRAINING_KEYS = (HAZARD_KEY, GUIDE_KEY)
+TRAINING_KEYS = (HAZARD_KEY, GUIDE_KEY, STRAIGHT_KEY)
 #: [-] weight of the KL(before ‖ after) term that keeps the policy's actions in the aux phase (PPG's β_clone).
 CLONE_WEIGHT = 1.0
 #: [-] the head's learning rate over the actor's: at the actor's rate and one pass per rollout,
@@ -100,10 +110,12 @@ class HazardLabels(gym.Wrapper):
     * ``guide`` (the ``guide_turn`` term's): adds ``obs["guide"]`` (float32, shape (1,)):
       :func:`guide_label` of the ``local-seen`` planner's decision, which knows only the
       cells the env's last ``depth.stack`` depth frames and lidar scans returned.
+    * ``straight`` (the ``guide_straight`` term's): adds ``obs["guide_straight"]`` (float32,
+      shape (1,)): :func:`straight_label` of the same planner's decision.
     """
 
     def __init__(self, env: gym.Env, cfg: Any = None, *, labels: bool = True, shaping: float = 0.0,
-                 gamma: float = 0.99, guide: bool = False) -> None:
+                 gamma: float = 0.99, guide: bool = False, straight: bool = False) -> None:
         from .baselines import LocalPlannerConfig, SeenLocalPlannerAgent
 
         super().__init__(env)
@@ -112,13 +124,16 @@ class HazardLabels(gym.Wrapper):
         self.shaping = float(shaping)
         self.gamma = float(gamma)
         self._ahead = 0.0
-        self._seen = SeenLocalPlannerAgent(self.cfg) if guide else None
+        self.guide, self.straight = bool(guide), bool(straight)
+        self._seen = SeenLocalPlannerAgent(self.cfg) if guide or straight else None
         spaces = dict(env.observation_space.spaces)
         if self.with_labels:
             spaces[HAZARD_KEY] = gym.spaces.Box(0.0, 1.0, (n_labels(self.cfg),), dtype=np.float32)
         if guide:
             spaces[GUIDE_KEY] = gym.spaces.Box(-1.0, 1.0, (1,), dtype=np.float32)
-        if self.with_labels or guide:
+        if straight:
+            spaces[STRAIGHT_KEY] = gym.spaces.Box(0.0, 1.0, (1,), dtype=np.float32)
+        if self.with_labels or guide or straight:
             self.observation_space = gym.spaces.Dict(spaces)
 
     def _decision(self):
@@ -133,8 +148,11 @@ class HazardLabels(gym.Wrapper):
     def _observe(self, obs: dict, decision) -> dict:
         out = {**obs, HAZARD_KEY: self.labels(decision)} if self.with_labels else obs
         if self._seen is not None:
-            out = {**out, GUIDE_KEY: np.array([guide_label(self._seen.decide(self.env), self.cfg.max_slope_deg)],
-                                                  np.float32)}
+            seen = self._seen.decide(self.env)
+            if self.guide:
+                out = {**out, GUIDE_KEY: np.array([guide_label(seen, self.cfg.max_slope_deg)], np.float32)}
+            if self.straight:
+                out = {**out, STRAIGHT_KEY: np.array([straight_label(seen, self.cfg.max_slope_deg)], np.float32)}
         return out
 
     def _true_map_decision(self):
@@ -186,6 +204,15 @@ def guide_label(decision, max_slope_deg: float = 15.0) -> float:
     if not decision.feasible or slope_ahead(decision) <= max_slope_deg:
         return 0.0
     return float(np.sign(decision.heading_err_rad))  # not 0: the open heading chosen is not straight ahead
+
+
+def straight_label(decision, max_slope_deg: float = 15.0) -> float:
+    """1 when ``decision``'s corridor straight ahead is clear (not steeper than ``max_slope_deg``)
+    and its own action drives straight on (ω = 0), else 0."""
+    from lunar_env.env import ACTIONS
+
+    clear = decision.feasible and slope_ahead(decision) <= max_slope_deg
+    return float(clear and ACTIONS[int(decision.action)][1] == 0.0)
 
 
 def turn_sides():
@@ -243,28 +270,31 @@ class HazardAuxMixin:
     """The auxiliary phase for an SB3 PPO subclass (``class X(HazardAuxMixin, PPO)``).
 
     ``aux_hazard`` > 0 with ``obs["hazard"]`` in the observation space builds the head;
-    ``guide_turn`` > 0 with ``obs["guide"]`` adds the turn-guidance term; ``mirror_symmetry`` > 0
+    ``guide_turn`` > 0 with ``obs["guide"]`` adds the turn-guidance term, ``guide_straight`` > 0 with
+    ``obs["guide_straight"]`` the straight-on one; ``mirror_symmetry`` > 0
     the mirror term (any observation); with none the class is PPO unchanged (and loads every
     checkpoint saved before).
     """
 
     aux_hazard: float = 0.0
     guide_turn: float = 0.0
+    guide_straight: float = 0.0
     mirror_symmetry: float = 0.0
     aux_head = None
     aux_optimizer = None
 
-    def _aux_terms(self) -> tuple[bool, bool]:
-        """(head, guide): which terms the phase has, given the weights and the observation space."""
+    def _aux_terms(self) -> tuple[bool, bool, bool]:
+        """(head, guide, straight): which terms the phase has, given the weights and the observation space."""
         space = self.observation_space
         keys = space.spaces if isinstance(space, gym.spaces.Dict) else {}
-        return self.aux_hazard > 0 and HAZARD_KEY in keys, self.guide_turn > 0 and GUIDE_KEY in keys
+        return (self.aux_hazard > 0 and HAZARD_KEY in keys, self.guide_turn > 0 and GUIDE_KEY in keys,
+                self.guide_straight > 0 and STRAIGHT_KEY in keys)
 
     def _setup_model(self) -> None:
         super()._setup_model()
         self.aux_head = self.aux_optimizer = None
-        head, guide = self._aux_terms()
-        if not (head or guide or self.mirror_symmetry > 0):
+        head, guide, straight = self._aux_terms()
+        if not (head or guide or straight or self.mirror_symmetry > 0):
             return
         import torch as th
 
@@ -342,7 +372,8 @@ class HazardAuxMixin:
         import torch as th
         import torch.nn.functional as F
 
-        head, guide = self.aux_head is not None, self._aux_terms()[1]
+        _, guide, straight = self._aux_terms()
+        head = self.aux_head is not None
         mirror = self.mirror_symmetry > 0
         buf = self.rollout_buffer
         n = buf.buffer_size * buf.n_envs
@@ -353,6 +384,7 @@ class HazardAuxMixin:
         sides = th.as_tensor(turn_sides(), device=old.device)
         perm = th.as_tensor(mirror_actions(), device=old.device)
         sums = dict.fromkeys((["bce", "positive"] if head else []) + (["guide_nll", "guided"] if guide else [])
+                             + (["straight_nll", "straight_guided"] if straight else [])
                              + (["mirror_js"] if mirror else []), 0.0)
         agree_before = self._mirror_agreement(buf, n, old, perm) if mirror else None
         batches = 0
@@ -364,6 +396,7 @@ class HazardAuxMixin:
             logp = F.log_softmax(logits, -1)
             at = th.as_tensor(idx, device=old.device)
             kl_each = (old[at].exp() * (old[at] - logp)).sum(-1)
+            held = th.ones_like(kl_each, dtype=th.bool)  # the steps no guidance term labels
             loss = 0.0
             if head:
                 target = obs[HAZARD_KEY]
@@ -374,13 +407,21 @@ class HazardAuxMixin:
             if guide:
                 g = obs[GUIDE_KEY].reshape(-1)
                 m = g != 0
-                kl_each = kl_each[~m]
+                held &= ~m
                 if m.any():
                     toward = sides[None, :] == g[m][:, None]
                     nll = -th.logsumexp(logp[m].masked_fill(~toward, -math.inf), -1).mean()
                     loss = loss + self.guide_turn * nll
                     sums["guide_nll"] += nll.item()
                 sums["guided"] += float(m.float().mean())
+            if straight:
+                m = obs[STRAIGHT_KEY].reshape(-1) > 0.5
+                held &= ~m
+                if m.any():
+                    nll = -th.logsumexp(logp[m].masked_fill((sides != 0)[None, :], -math.inf), -1).mean()
+                    loss = loss + self.guide_straight * nll
+                    sums["straight_nll"] += nll.item()
+                sums["straight_guided"] += float(m.float().mean())
             if mirror:
                 mlogits = self._heads(mirror_obs(obs))[0]
                 mlogp = F.log_softmax(mlogits, -1)[:, perm]  # [:, a]: log π(mirror of a | mirrored obs)
@@ -389,6 +430,7 @@ class HazardAuxMixin:
                 loss = loss + self.mirror_symmetry * ce
                 ent = -(mean * mean.clamp_min(1e-12).log()).sum(-1).mean()
                 sums["mirror_js"] += 0.5 * (ce.item() - 2 * ent.item())  # Jensen-Shannon divergence [nats]
+            kl_each = kl_each[held]
             if len(kl_each):
                 loss = loss + CLONE_WEIGHT * kl_each.mean()
             if values is not None:
@@ -412,6 +454,10 @@ class HazardAuxMixin:
             m = g != 0
             for name, lp in (("agree_before", old), ("agree_after", new)):
                 out[name] = float((sides[lp[m].argmax(-1)] == g[m]).float().mean()) if m.any() else float("nan")
+        if straight:
+            m = th.as_tensor(buf.observations[STRAIGHT_KEY].reshape(n), device=old.device) > 0.5
+            for name, lp in (("straight_before", old), ("straight_after", new)):
+                out[name] = float((sides[lp[m].argmax(-1)] == 0).float().mean()) if m.any() else float("nan")
         out["kl"] = float((old.exp() * (old - new)).sum(-1).mean())
         out["value_drift"] = float(((new_v - old_v) ** 2).mean()) / v_scale
         for k, v in out.items():

@@ -277,7 +277,8 @@ def train(spec: TrainSpec, resume: bool = False, progress: Optional[Callable[[di
                            gamma=float(getattr(pcfg, "gamma", 0.99)),
                            hazard_labels=float(getattr(pcfg, "aux_hazard", 0.0)) > 0,
                            hazard_shaping=float(getattr(pcfg, "hazard_shaping", 0.0)),
-                           hazard_guide=float(getattr(pcfg, "guide_turn", 0.0)) > 0)
+                           hazard_guide=float(getattr(pcfg, "guide_turn", 0.0)) > 0,
+                           guide_straight=float(getattr(pcfg, "guide_straight", 0.0)) > 0)
     except BaseException:
         if old_term is not None:
             signal.signal(signal.SIGTERM, old_term)

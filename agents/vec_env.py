@@ -26,19 +26,22 @@ def worker_env(stage: str, mode: str, small: bool, overrides: dict[str, Any]):
     return make_env(stage, mode=mode, small=small, overrides=overrides or None)
 
 
-def _labelled(env, hazard_labels: bool, hazard_shaping: float = 0.0, gamma: float = 0.99, hazard_guide: bool = False):
+def _labelled(env, hazard_labels: bool, hazard_shaping: float = 0.0, gamma: float = 0.99, hazard_guide: bool = False,
+              guide_straight: bool = False):
     """The env, with the training-only hazard signals when asked: the auxiliary head's labels
-    and the shaping reward from the true map, and the turn guidance from what the env's
-    sensors returned (agents/aux_hazard.py)."""
-    if not hazard_labels and not hazard_shaping and not hazard_guide:
+    and the shaping reward from the true map, and the turn and straight-on guidance from what
+    the env's sensors returned (agents/aux_hazard.py)."""
+    if not hazard_labels and not hazard_shaping and not hazard_guide and not guide_straight:
         return env
     from .aux_hazard import HazardLabels
 
-    return HazardLabels(env, labels=hazard_labels, shaping=hazard_shaping, gamma=gamma, guide=hazard_guide)
+    return HazardLabels(env, labels=hazard_labels, shaping=hazard_shaping, gamma=gamma, guide=hazard_guide,
+                        straight=guide_straight)
 
 
 def _env_factory(stage: str, mode: str, small: bool, overrides: dict[str, Any], seed: int, hazard_labels: bool = False,
-                 hazard_shaping: float = 0.0, gamma: float = 0.99, hazard_guide: bool = False):
+                 hazard_shaping: float = 0.0, gamma: float = 0.99, hazard_guide: bool = False,
+                 guide_straight: bool = False):
     def make():
         # A SIGTERM to the whole process group (systemd, a closing terminal) must leave
         # the workers running until the trainer has saved; it then kills them itself.
@@ -46,7 +49,8 @@ def _env_factory(stage: str, mode: str, small: bool, overrides: dict[str, Any], 
             signal.signal(signal.SIGTERM, signal.SIG_IGN)
         except ValueError:
             pass
-        env = _labelled(worker_env(stage, mode, small, overrides), hazard_labels, hazard_shaping, gamma, hazard_guide)
+        env = _labelled(worker_env(stage, mode, small, overrides), hazard_labels, hazard_shaping, gamma, hazard_guide,
+                        guide_straight)
         env.reset(seed=seed)
         return env
 
@@ -54,18 +58,20 @@ def _env_factory(stage: str, mode: str, small: bool, overrides: dict[str, Any], 
 
 
 def make_vec_env(spec: TrainSpec, stage: str, n_envs: int, normalize_reward: bool = False, gamma: float = 0.99,
-                 hazard_labels: bool = False, hazard_shaping: float = 0.0, hazard_guide: bool = False):
+                 hazard_labels: bool = False, hazard_shaping: float = 0.0, hazard_guide: bool = False,
+                 guide_straight: bool = False):
     """The training envs: ``n_envs`` workers (subprocesses when > 1), monitored, and with
     ``normalize_reward`` wrapped in VecNormalize on rewards only (the learner sees
     scaled rewards; the callback logs the original ones). ``hazard_labels`` adds the
     auxiliary head's ``obs["hazard"]``, ``hazard_shaping`` > 0 the shaping reward of that
     weight (the learner sees it; the callback logs the env's reward without it),
-    ``hazard_guide`` the ``guide_turn`` term's ``obs["guide"]`` (agents/aux_hazard.py)."""
+    ``hazard_guide`` the ``guide_turn`` term's ``obs["guide"]``, ``guide_straight`` the
+    ``guide_straight`` term's ``obs["guide_straight"]`` (agents/aux_hazard.py)."""
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor, VecNormalize
 
     ov = {"new_map_every": spec.new_map_every, **spec.overrides}
     fns = [_env_factory(stage, spec.mode, spec.small, ov, spec.seed + 1000 * i, hazard_labels, hazard_shaping, gamma,
-                        hazard_guide) for i in range(n_envs)]
+                        hazard_guide, guide_straight) for i in range(n_envs)]
     if n_envs > 1:
         vec = SubprocVecEnv(fns, start_method="forkserver")
     else:
@@ -73,7 +79,7 @@ def make_vec_env(spec: TrainSpec, stage: str, n_envs: int, normalize_reward: boo
         from lunar_demo.curricula import make_env
 
         vec = DummyVecEnv([lambda: _labelled(make_env(stage, mode=spec.mode, small=spec.small, overrides=ov),
-                                             hazard_labels, hazard_shaping, gamma, hazard_guide)])
+                                             hazard_labels, hazard_shaping, gamma, hazard_guide, guide_straight)])
     vec = VecMonitor(vec)
     vec.seed(spec.seed)
     if normalize_reward:

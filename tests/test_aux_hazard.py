@@ -10,8 +10,8 @@ import pytest
 import torch as th
 
 from lunar_demo.agents.algos import ALGO_CLASSES, make_model, preset
-from lunar_demo.agents.aux_hazard import (GUIDE_KEY, HAZARD_KEY, HazardLabels, agent_space, auc, mirror_actions, mirror_obs,
-                                        n_labels, turn_sides)
+from lunar_demo.agents.aux_hazard import (GUIDE_KEY, HAZARD_KEY, STRAIGHT_KEY, HazardLabels, agent_space, auc,
+                                        mirror_actions, mirror_obs, n_labels, turn_sides)
 from lunar_demo.agents.store import load_policy
 from lunar_demo.agents.train import TrainSpec, train
 from lunar_demo.curricula import make_env as stage_env
@@ -324,3 +324,86 @@ def test_a_run_with_the_mirror_term_ships_a_plain_policy(tmp_path):
     agent = load_policy(tmp_path / "m", plain.observation_space, plain.action_space)
     obs, _ = plain.reset(seed=1)
     assert 0 <= agent.act(obs, plain) < plain.action_space.n
+
+
+# --------------------------------------------------------------- straight-on guidance (session 18)
+def _guidance_driving(hm, start, goal, steps=40):
+    """What the guide and the straight label say at each step of driving straight on, as a string:
+    S (straight on), L / R (turn), . (neither)."""
+    from lunar_demo.agents.baselines import steer_action
+
+    env = HazardLabels(make_env(hm, mode="kinematic"), labels=False, guide=True, straight=True)
+    try:
+        obs, _ = env.reset(seed=0, options={"start": start, "goal": goal})
+        out = []
+        for _ in range(steps):
+            assert env.observation_space[STRAIGHT_KEY].contains(obs[STRAIGHT_KEY])
+            s, g = obs[STRAIGHT_KEY][0], obs[GUIDE_KEY][0]
+            assert not (s and g)  # never both
+            out.append("S" if s else {1: "L", -1: "R", 0: "."}[int(g)])
+            obs, _, terminated, truncated, _ = env.step(steer_action(0.0))
+            if terminated or truncated:
+                break
+        return "".join(out)
+    finally:
+        env.close()
+
+
+def test_the_straight_label_marks_clear_ground_the_planner_drives_straight_on_and_only_that():
+    assert set(_guidance_driving(flat(40.0, 0.25), (0.0, 0.0, 0.0), (16.0, 0.0))) == {"S"}  # aligned, clear
+    assert set(_guidance_driving(flat(40.0, 0.25), (0.0, 0.0, 0.5), (16.0, 0.0))) == {"."}  # the planner would turn
+    # towards the crater's rim: straight on while the frames show clear ground, then the turn, never straight again
+    seq = _guidance_driving(crater_map(), (0.0, 1.5, 0.0), (16.0, 1.5))
+    first_turn = seq.index("L")
+    assert seq.startswith("SSSS") and "S" not in seq[first_turn:]
+
+
+def test_the_straight_term_raises_straight_on_the_labelled_steps_and_holds_the_rest(tmp_path):
+    env = HazardLabels(stage_env("hazards", small=True), labels=False, straight=True)
+    cfg = preset("ppo", "fast", n_envs=1, n_steps=256, network="light", guide_straight=1.0)
+    model = make_model("ppo", cfg, env, seed=0, device="cpu", tensorboard_log=str(tmp_path / "tb"))
+    model.learn(256)
+    assert model.aux_head is None and model.aux_optimizer is not None
+    buf = model.rollout_buffer
+    n = buf.buffer_size * buf.n_envs
+    if not buf.generator_ready:
+        next(buf.get(n))
+    straight = th.as_tensor(turn_sides() == 0)
+    labelled = np.random.default_rng(1).random(n) < 1 / 3
+    buf.observations[STRAIGHT_KEY] = labelled.astype(np.float32).reshape(buf.observations[STRAIGHT_KEY].shape)
+    with th.no_grad():
+        before = model._snapshot(buf, n)[0]
+    phases = [model.aux_phase() for _ in range(10)]
+    with th.no_grad():
+        after = model._snapshot(buf, n)[0]
+
+    def p_straight(logp, mask):
+        return float(logp.exp()[:, straight].sum(-1)[th.as_tensor(mask)].mean())
+
+    assert p_straight(after, labelled) > p_straight(before, labelled) + 0.2
+    assert phases[-1]["straight_after"] > 0.6 and phases[-1]["straight_nll"] < phases[0]["straight_nll"]
+    assert 0.25 < phases[0]["straight_guided"] < 0.42
+    assert max(p["kl"] for p in phases) < 0.05  # each phase is held to the policy it started from
+    header = (tmp_path / "aux_hazard.csv").read_text().splitlines()[0].split(",")
+    assert header == ["timesteps", "straight_nll", "straight_guided", "straight_before", "straight_after", "kl",
+                      "value_drift"]
+
+
+def test_the_settings_table_refuses_a_negative_straight_weight():
+    with pytest.raises(ConfigError, match="guide_straight"):
+        check_hyper("ppo", {"guide_straight": -1.0})
+
+
+def test_a_run_with_both_guides_ships_a_plain_policy(tmp_path):
+    s = train(_spec(tmp_path, "s", timesteps=256, hyper={"guide_turn": 1.0, "guide_straight": 1.0}))
+    assert s["done"]
+    header = (tmp_path / "s" / "aux_hazard.csv").read_text().splitlines()[0].split(",")
+    assert {"guide_nll", "straight_nll", "agree_after", "straight_after"} <= set(header)
+    assert "guide_straight: 1.0" in (tmp_path / "s" / "config.yaml").read_text()
+    info = json.loads((tmp_path / "s" / "agent.json").read_text())
+    assert STRAIGHT_KEY not in info["observation_space"] and GUIDE_KEY not in info["observation_space"]
+    plain = stage_env("scene1", small=True)
+    agent = load_policy(tmp_path / "s", plain.observation_space, plain.action_space)
+    obs, _ = plain.reset(seed=1)
+    assert 0 <= agent.act(obs, plain) < plain.action_space.n
+    assert agent_space(HazardLabels(plain, straight=True).observation_space) == plain.observation_space
