@@ -95,11 +95,14 @@ def _check_init(spec: TrainSpec, pcfg) -> None:
             f"(preset {info.get('preset_name')}); this run trains {spec.algo} with the {pcfg.network} network "
             f"and preset {spec.preset}: use the same algorithm, network and preset"
         )
+    # A gain left at the preset's value must match the parent's; one given with --hp is a deliberate
+    # rescale of the heading input (the weights carry over, the heading error reaches them G/g times larger).
     gain = float(info.get("preset", {}).get("heading_gain", 1.0))
-    if gain != float(pcfg.heading_gain):
+    if gain != float(pcfg.heading_gain) and "heading_gain" not in spec.hyper:
         raise AgentError(
             f"--init {spec.init} was trained with heading_gain {gain:g}; this run's preset has "
-            f"{float(pcfg.heading_gain):g}: add --hp heading_gain={gain:g} to fine-tune it"
+            f"{float(pcfg.heading_gain):g}: add --hp heading_gain={gain:g} to fine-tune it (or another value "
+            f"with --hp to rescale its heading input)"
         )
 
 

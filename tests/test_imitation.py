@@ -119,6 +119,14 @@ def test_train_cli_clones_then_trains_and_records_it(tmp_path):
                        capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert p.returncode == 2 and "--hp heading_gain=10" in p.stderr and "Traceback" not in p.stderr, p.stderr
     assert not (tmp_path / "ft").exists()  # refused before the run folder was made
+    # a gain given with --hp is a deliberate rescale of the heading input: the weights carry over
+    r = runner.invoke(app, ["train", "--stages", "scene1", "--small", "--timesteps", "64", "--n-envs", "1",
+                            "--out", str(tmp_path / "ft1"), "--init", str(out), "--hp", "heading_gain=1"])
+    assert r.exit_code == 0, r.output
+    e = stage_env("scene1", small=True)
+    child = load_policy(tmp_path / "ft1", e.observation_space, e.action_space)
+    assert float(child.model.policy.features_extractor.state_gain[0]) == 1.0
+    e.close()
 
 
 def test_train_cli_refuses_cloning_into_dqn(tmp_path):
