@@ -266,6 +266,12 @@ def auc(scores, labels) -> float:
     return float((ranks[pos].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
 
 
+def _agreement(sides, logp, mask, target) -> float:
+    """Share of the ``mask``ed steps whose most likely action under ``logp`` turns to ``target``
+    (+1 left, −1 right, 0 straight on; a value or one per masked step); NaN when none is masked."""
+    return float((sides[logp[mask].argmax(-1)] == target).float().mean()) if mask.any() else float("nan")
+
+
 class HazardAuxMixin:
     """The auxiliary phase for an SB3 PPO subclass (``class X(HazardAuxMixin, PPO)``).
 
@@ -453,11 +459,11 @@ class HazardAuxMixin:
             g = th.as_tensor(buf.observations[GUIDE_KEY].reshape(n), device=old.device)
             m = g != 0
             for name, lp in (("agree_before", old), ("agree_after", new)):
-                out[name] = float((sides[lp[m].argmax(-1)] == g[m]).float().mean()) if m.any() else float("nan")
+                out[name] = _agreement(sides, lp, m, g[m])
         if straight:
             m = th.as_tensor(buf.observations[STRAIGHT_KEY].reshape(n), device=old.device) > 0.5
             for name, lp in (("straight_before", old), ("straight_after", new)):
-                out[name] = float((sides[lp[m].argmax(-1)] == 0).float().mean()) if m.any() else float("nan")
+                out[name] = _agreement(sides, lp, m, 0.0)
         out["kl"] = float((old.exp() * (old - new)).sum(-1).mean())
         out["value_drift"] = float(((new_v - old_v) ** 2).mean()) / v_scale
         for k, v in out.items():
