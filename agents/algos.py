@@ -62,6 +62,9 @@ class PPOPreset:
     # On steps where that planner reads the way ahead as clear and would itself drive straight on,
     # the phase raises the policy's probability of a straight action (agents/aux_hazard.py); 0: off.
     guide_straight: float = 0.0  # [-] weight of −log P(straight on) on those steps
+    # On steps where that planner reads the way ahead as clear and turns all the same (towards the
+    # goal), the phase raises the policy's probability of turning to its side (agents/aux_hazard.py); 0: off.
+    guide_goal: float = 0.0  # [-] weight of −log P(turn to the planner's side) on those steps
     # The auxiliary phase pulls the policy on each rollout step's mirror image (depth and lidar
     # flipped, heading error and turn negated) toward the mirrored policy (agents/aux_hazard.py);
     # 0 turns it off.
@@ -152,10 +155,11 @@ class DualLrPPO(HazardAuxMixin, PPO):
     with the optional auxiliary hazard phase (``aux_hazard`` > 0, :class:`HazardAuxMixin`)."""
 
     def __init__(self, *args: Any, aux_hazard: float = 0.0, guide_turn: float = 0.0, mirror_symmetry: float = 0.0,
-                 guide_straight: float = 0.0, **kwargs: Any) -> None:
+                 guide_straight: float = 0.0, guide_goal: float = 0.0, **kwargs: Any) -> None:
         self.aux_hazard = float(aux_hazard)  # read by _setup_model, which PPO's __init__ calls
         self.guide_turn = float(guide_turn)
         self.guide_straight = float(guide_straight)
+        self.guide_goal = float(guide_goal)
         self.mirror_symmetry = float(mirror_symmetry)
         super().__init__(*args, **kwargs)
 
@@ -189,7 +193,7 @@ def make_model(algo: str, cfg, env, seed: int, tensorboard_log: str | None = Non
             clip_range=cfg.clip_range, ent_coef=cfg.ent_coef, vf_coef=cfg.vf_coef,
             max_grad_norm=cfg.max_grad_norm, policy_kwargs=policy_kwargs, aux_hazard=cfg.aux_hazard,
             guide_turn=cfg.guide_turn, mirror_symmetry=cfg.mirror_symmetry, guide_straight=cfg.guide_straight,
-            **common,
+            guide_goal=cfg.guide_goal, **common,
         )
     if algo == "dqn":
         policy_kwargs = dict(features_extractor_class=extractor, features_extractor_kwargs=fx_kwargs,

@@ -42,6 +42,16 @@ on 23 % of its steps before the guided fine-tune that made ``ppo_scene2`` and on
 the same ``local-seen`` planner reads the way ahead as clear and its own action is straight on
 (:func:`straight_label`), else 0; the phase raises the summed probability of the straight
 actions on those steps (weight ``guide_straight``), and holds the policy (KL) on the rest.
+``--hp guide_goal=W`` (session 19) labels the steps the two leave out: where the planner reads
+the way ahead as clear and turns towards the goal (:func:`goal_label`). A curriculum trained
+from random weights with the turn and straight-on guides at ``heading_gain=10`` reached 77.5 %
+sampled on the hazard course but 35 % greedy, 21 of 40 at the time limit: on flat ground its
+most likely action was straight on at every heading error from −30° to +30°
+(docs/results/heading_probe.py). The straight-on labels come only where the rover is aligned,
+and nothing but the progress reward taught it to turn back to the goal; with this term the
+phase raises the probability of turning to the planner's side there too, so on every clear step
+the policy is pulled to the planner's side (left, straight on, right), and on blocked ones by
+the turn guidance.
 ``--hp hazard_shaping=W`` uses the same map signal differently: as potential-based reward
 shaping in :class:`HazardLabels` (no labels, no head; session 8's run 13).
 ``--hp mirror_symmetry=W`` (session 17) needs no labels at all: the rover, its sensors and the
@@ -59,7 +69,7 @@ and roll negated) and pulls the two distributions, the mirrored one re-indexed b
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, Optional
 
 import gymnasium as gym
 import numpy as np
@@ -70,8 +80,10 @@ HAZARD_KEY = "hazard"
 GUIDE_KEY = "guide"
 #: The observation key of the straight-on guidance (``guide_straight``); training envs only.
 STRAIGHT_KEY = "guide_straight"
+#: The observation key of the turn-to-the-goal guidance on clear ground (``guide_goal``); training envs only.
+GOAL_KEY = "guide_goal"
 #: Keys no extractor reads and no saved agent's observation space holds.
-TRAINING_KEYS = (HAZARD_KEY, GUIDE_KEY, STRAIGHT_KEY)
+TRAINING_KEYS = (HAZARD_KEY, GUIDE_KEY, STRAIGHT_KEY, GOAL_KEY)
 #: [-] weight of the KL(before ‖ after) term that keeps the policy's actions in the aux phase (PPG's β_clone).
 CLONE_WEIGHT = 1.0
 #: [-] the head's learning rate over the actor's: at the actor's rate and one pass per rollout,
@@ -112,10 +124,12 @@ class HazardLabels(gym.Wrapper):
       cells the env's last ``depth.stack`` depth frames and lidar scans returned.
     * ``straight`` (the ``guide_straight`` term's): adds ``obs["guide_straight"]`` (float32,
       shape (1,)): :func:`straight_label` of the same planner's decision.
+    * ``goal`` (the ``guide_goal`` term's): adds ``obs["guide_goal"]`` (float32, shape (1,)):
+      :func:`goal_label` of the same planner's decision.
     """
 
     def __init__(self, env: gym.Env, cfg: Any = None, *, labels: bool = True, shaping: float = 0.0,
-                 gamma: float = 0.99, guide: bool = False, straight: bool = False) -> None:
+                 gamma: float = 0.99, guide: bool = False, straight: bool = False, goal: bool = False) -> None:
         from .baselines import LocalPlannerConfig, SeenLocalPlannerAgent
 
         super().__init__(env)
@@ -124,8 +138,8 @@ class HazardLabels(gym.Wrapper):
         self.shaping = float(shaping)
         self.gamma = float(gamma)
         self._ahead = 0.0
-        self.guide, self.straight = bool(guide), bool(straight)
-        self._seen = SeenLocalPlannerAgent(self.cfg) if guide or straight else None
+        self.guide, self.straight, self.goal = bool(guide), bool(straight), bool(goal)
+        self._seen = SeenLocalPlannerAgent(self.cfg) if guide or straight or goal else None
         spaces = dict(env.observation_space.spaces)
         if self.with_labels:
             spaces[HAZARD_KEY] = gym.spaces.Box(0.0, 1.0, (n_labels(self.cfg),), dtype=np.float32)
@@ -133,7 +147,9 @@ class HazardLabels(gym.Wrapper):
             spaces[GUIDE_KEY] = gym.spaces.Box(-1.0, 1.0, (1,), dtype=np.float32)
         if straight:
             spaces[STRAIGHT_KEY] = gym.spaces.Box(0.0, 1.0, (1,), dtype=np.float32)
-        if self.with_labels or guide or straight:
+        if goal:
+            spaces[GOAL_KEY] = gym.spaces.Box(-1.0, 1.0, (1,), dtype=np.float32)
+        if self.with_labels or guide or straight or goal:
             self.observation_space = gym.spaces.Dict(spaces)
 
     def _decision(self):
@@ -153,6 +169,8 @@ class HazardLabels(gym.Wrapper):
                 out = {**out, GUIDE_KEY: np.array([guide_label(seen, self.cfg.max_slope_deg)], np.float32)}
             if self.straight:
                 out = {**out, STRAIGHT_KEY: np.array([straight_label(seen, self.cfg.max_slope_deg)], np.float32)}
+            if self.goal:
+                out = {**out, GOAL_KEY: np.array([goal_label(seen, self.cfg.max_slope_deg)], np.float32)}
         return out
 
     def _true_map_decision(self):
@@ -215,6 +233,27 @@ def straight_label(decision, max_slope_deg: float = 15.0) -> float:
     return float(clear and ACTIONS[int(decision.action)][1] == 0.0)
 
 
+def goal_label(decision, max_slope_deg: float = 15.0) -> float:
+    """The side ``decision``'s own action turns to (+1 left, −1 right) when its corridor straight
+    ahead is clear (not steeper than ``max_slope_deg``) and it turns all the same (towards the goal);
+    else 0. Where :func:`guide_label` and :func:`straight_label` are 0 on a feasible decision, this is not."""
+    from lunar_env.env import ACTIONS
+
+    clear = decision.feasible and slope_ahead(decision) <= max_slope_deg
+    return float(np.sign(ACTIONS[int(decision.action)][1])) if clear else 0.0
+
+
+def training_signals(pcfg) -> Optional[dict[str, Any]]:
+    """The keyword arguments of :class:`HazardLabels` a preset's weights ask for (None: no wrapper):
+    the one place the preset's training-only terms are mapped to the env's signals."""
+    w = {k: float(getattr(pcfg, k, 0.0)) for k in ("aux_hazard", "hazard_shaping", "guide_turn", "guide_straight",
+                                                  "guide_goal")}
+    if not any(v > 0 for v in w.values()):
+        return None
+    return dict(labels=w["aux_hazard"] > 0, shaping=w["hazard_shaping"], gamma=float(getattr(pcfg, "gamma", 0.99)),
+                guide=w["guide_turn"] > 0, straight=w["guide_straight"] > 0, goal=w["guide_goal"] > 0)
+
+
 def turn_sides():
     """(n_actions,) the sign of each Table-1 action's turn rate (+1 left, 0 straight, −1 right)."""
     from lunar_env.env import ACTIONS
@@ -266,6 +305,22 @@ def auc(scores, labels) -> float:
     return float((ranks[pos].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
 
 
+#: The guidance terms that pull the policy to a side on the steps they label: (observation key,
+#: weight attribute, (nll, labelled share, agreement before, agreement after) column names).
+SIDE_TERMS = ((GUIDE_KEY, "guide_turn", ("guide_nll", "guided", "agree_before", "agree_after")),
+              (STRAIGHT_KEY, "guide_straight", ("straight_nll", "straight_guided", "straight_before", "straight_after")),
+              (GOAL_KEY, "guide_goal", ("goal_nll", "goal_guided", "goal_before", "goal_after")))
+
+
+def _side_targets(key, labels):
+    """(mask, side) of a guidance term's labels: the steps it labels and the side each is pulled to
+    (+1 left, −1 right, 0 straight on). The straight-on labels are 1 / 0; the others a side or 0."""
+    labels = labels.reshape(-1)
+    if key == STRAIGHT_KEY:
+        return labels > 0.5, labels * 0
+    return labels != 0, labels
+
+
 def _agreement(sides, logp, mask, target) -> float:
     """Share of the ``mask``ed steps whose most likely action under ``logp`` turns to ``target``
     (+1 left, −1 right, 0 straight on; a value or one per masked step); NaN when none is masked."""
@@ -277,7 +332,8 @@ class HazardAuxMixin:
 
     ``aux_hazard`` > 0 with ``obs["hazard"]`` in the observation space builds the head;
     ``guide_turn`` > 0 with ``obs["guide"]`` adds the turn-guidance term, ``guide_straight`` > 0 with
-    ``obs["guide_straight"]`` the straight-on one; ``mirror_symmetry`` > 0
+    ``obs["guide_straight"]`` the straight-on one, ``guide_goal`` > 0 with ``obs["guide_goal"]`` the
+    turn-to-the-goal one on clear ground; ``mirror_symmetry`` > 0
     the mirror term (any observation); with none the class is PPO unchanged (and loads every
     checkpoint saved before).
     """
@@ -285,22 +341,23 @@ class HazardAuxMixin:
     aux_hazard: float = 0.0
     guide_turn: float = 0.0
     guide_straight: float = 0.0
+    guide_goal: float = 0.0
     mirror_symmetry: float = 0.0
     aux_head = None
     aux_optimizer = None
 
-    def _aux_terms(self) -> tuple[bool, bool, bool]:
-        """(head, guide, straight): which terms the phase has, given the weights and the observation space."""
+    def _aux_terms(self) -> tuple[bool, bool, bool, bool]:
+        """(head, guide, straight, goal): which terms the phase has, given the weights and the observation space."""
         space = self.observation_space
         keys = space.spaces if isinstance(space, gym.spaces.Dict) else {}
         return (self.aux_hazard > 0 and HAZARD_KEY in keys, self.guide_turn > 0 and GUIDE_KEY in keys,
-                self.guide_straight > 0 and STRAIGHT_KEY in keys)
+                self.guide_straight > 0 and STRAIGHT_KEY in keys, self.guide_goal > 0 and GOAL_KEY in keys)
 
     def _setup_model(self) -> None:
         super()._setup_model()
         self.aux_head = self.aux_optimizer = None
-        head, guide, straight = self._aux_terms()
-        if not (head or guide or straight or self.mirror_symmetry > 0):
+        head, guide, straight, goal = self._aux_terms()
+        if not (head or guide or straight or goal or self.mirror_symmetry > 0):
             return
         import torch as th
 
@@ -378,7 +435,7 @@ class HazardAuxMixin:
         import torch as th
         import torch.nn.functional as F
 
-        _, guide, straight = self._aux_terms()
+        _, guide, straight, goal = self._aux_terms()
         head = self.aux_head is not None
         mirror = self.mirror_symmetry > 0
         buf = self.rollout_buffer
@@ -389,8 +446,9 @@ class HazardAuxMixin:
         v_scale = float(old_v.var()) + 1e-8
         sides = th.as_tensor(turn_sides(), device=old.device)
         perm = th.as_tensor(mirror_actions(), device=old.device)
-        sums = dict.fromkeys((["bce", "positive"] if head else []) + (["guide_nll", "guided"] if guide else [])
-                             + (["straight_nll", "straight_guided"] if straight else [])
+        terms = [(key, getattr(self, weight), names)
+                 for (key, weight, names), on in zip(SIDE_TERMS, (guide, straight, goal)) if on]
+        sums = dict.fromkeys((["bce", "positive"] if head else []) + [x for *_, names in terms for x in names[:2]]
                              + (["mirror_js"] if mirror else []), 0.0)
         agree_before = self._mirror_agreement(buf, n, old, perm) if mirror else None
         batches = 0
@@ -410,24 +468,15 @@ class HazardAuxMixin:
                 loss = loss + self.aux_hazard * bce
                 sums["bce"] += bce.item()
                 sums["positive"] += float(target.mean())
-            if guide:
-                g = obs[GUIDE_KEY].reshape(-1)
-                m = g != 0
+            for key, weight, (nll_name, share_name, _, _) in terms:
+                m, side = _side_targets(key, obs[key])
                 held &= ~m
                 if m.any():
-                    toward = sides[None, :] == g[m][:, None]
+                    toward = sides[None, :] == side[m][:, None]
                     nll = -th.logsumexp(logp[m].masked_fill(~toward, -math.inf), -1).mean()
-                    loss = loss + self.guide_turn * nll
-                    sums["guide_nll"] += nll.item()
-                sums["guided"] += float(m.float().mean())
-            if straight:
-                m = obs[STRAIGHT_KEY].reshape(-1) > 0.5
-                held &= ~m
-                if m.any():
-                    nll = -th.logsumexp(logp[m].masked_fill((sides != 0)[None, :], -math.inf), -1).mean()
-                    loss = loss + self.guide_straight * nll
-                    sums["straight_nll"] += nll.item()
-                sums["straight_guided"] += float(m.float().mean())
+                    loss = loss + weight * nll
+                    sums[nll_name] += nll.item()
+                sums[share_name] += float(m.float().mean())
             if mirror:
                 mlogits = self._heads(mirror_obs(obs))[0]
                 mlogp = F.log_softmax(mlogits, -1)[:, perm]  # [:, a]: log π(mirror of a | mirrored obs)
@@ -455,15 +504,10 @@ class HazardAuxMixin:
         if head:
             labels = th.as_tensor(buf.observations[HAZARD_KEY].reshape(n, -1), device=aux_all.device)
             out["auc"] = auc(aux_all.flatten(), labels.flatten())
-        if guide:
-            g = th.as_tensor(buf.observations[GUIDE_KEY].reshape(n), device=old.device)
-            m = g != 0
-            for name, lp in (("agree_before", old), ("agree_after", new)):
-                out[name] = _agreement(sides, lp, m, g[m])
-        if straight:
-            m = th.as_tensor(buf.observations[STRAIGHT_KEY].reshape(n), device=old.device) > 0.5
-            for name, lp in (("straight_before", old), ("straight_after", new)):
-                out[name] = _agreement(sides, lp, m, 0.0)
+        for key, _, (*_, before, after) in terms:
+            m, side = _side_targets(key, th.as_tensor(buf.observations[key].reshape(n), device=old.device))
+            for name, lp in ((before, old), (after, new)):
+                out[name] = _agreement(sides, lp, m, side[m])
         out["kl"] = float((old.exp() * (old - new)).sum(-1).mean())
         out["value_drift"] = float(((new_v - old_v) ** 2).mean()) / v_scale
         for k, v in out.items():

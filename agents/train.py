@@ -36,6 +36,7 @@ from typing import Any, Callable, Optional
 import yaml
 
 from .algos import ALGO_CLASSES, make_model, preset, transition_bytes
+from .aux_hazard import training_signals
 from .checkpoint import CHECKPOINT, PREVIOUS, find_checkpoint, load_reward_stats, trim_episodes, write_checkpoint, write_state
 from .curriculum import CurriculumCallback
 from .imitation import clone_expert
@@ -277,11 +278,7 @@ def train(spec: TrainSpec, resume: bool = False, progress: Optional[Callable[[di
     stage = spec.stages[state.stage_index]
     try:
         vec = make_vec_env(spec, stage, pcfg.n_envs, normalize_reward=bool(getattr(pcfg, "normalize_reward", False)),
-                           gamma=float(getattr(pcfg, "gamma", 0.99)),
-                           hazard_labels=float(getattr(pcfg, "aux_hazard", 0.0)) > 0,
-                           hazard_shaping=float(getattr(pcfg, "hazard_shaping", 0.0)),
-                           hazard_guide=float(getattr(pcfg, "guide_turn", 0.0)) > 0,
-                           guide_straight=float(getattr(pcfg, "guide_straight", 0.0)) > 0)
+                           gamma=float(getattr(pcfg, "gamma", 0.99)), signals=training_signals(pcfg))
     except BaseException:
         if old_term is not None:
             signal.signal(signal.SIGTERM, old_term)

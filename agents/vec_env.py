@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import signal
 import threading
-from typing import Any
+from typing import Any, Optional
 
 from .train_spec import TrainSpec
 
@@ -26,22 +26,20 @@ def worker_env(stage: str, mode: str, small: bool, overrides: dict[str, Any]):
     return make_env(stage, mode=mode, small=small, overrides=overrides or None)
 
 
-def _labelled(env, hazard_labels: bool, hazard_shaping: float = 0.0, gamma: float = 0.99, hazard_guide: bool = False,
-              guide_straight: bool = False):
-    """The env, with the training-only hazard signals when asked: the auxiliary head's labels
-    and the shaping reward from the true map, and the turn and straight-on guidance from what
-    the env's sensors returned (agents/aux_hazard.py)."""
-    if not hazard_labels and not hazard_shaping and not hazard_guide and not guide_straight:
+def _labelled(env, signals: Optional[dict[str, Any]] = None):
+    """The env, with the training-only hazard signals when asked (``signals``: the keyword
+    arguments of :class:`agents.aux_hazard.HazardLabels`, from :func:`agents.aux_hazard.training_signals`):
+    the auxiliary head's labels and the shaping reward from the true map, and the guidance from
+    what the env's sensors returned."""
+    if not signals:
         return env
     from .aux_hazard import HazardLabels
 
-    return HazardLabels(env, labels=hazard_labels, shaping=hazard_shaping, gamma=gamma, guide=hazard_guide,
-                        straight=guide_straight)
+    return HazardLabels(env, **signals)
 
 
-def _env_factory(stage: str, mode: str, small: bool, overrides: dict[str, Any], seed: int, hazard_labels: bool = False,
-                 hazard_shaping: float = 0.0, gamma: float = 0.99, hazard_guide: bool = False,
-                 guide_straight: bool = False):
+def _env_factory(stage: str, mode: str, small: bool, overrides: dict[str, Any], seed: int,
+                 signals: Optional[dict[str, Any]] = None):
     def make():
         # A SIGTERM to the whole process group (systemd, a closing terminal) must leave
         # the workers running until the trainer has saved; it then kills them itself.
@@ -49,8 +47,7 @@ def _env_factory(stage: str, mode: str, small: bool, overrides: dict[str, Any], 
             signal.signal(signal.SIGTERM, signal.SIG_IGN)
         except ValueError:
             pass
-        env = _labelled(worker_env(stage, mode, small, overrides), hazard_labels, hazard_shaping, gamma, hazard_guide,
-                        guide_straight)
+        env = _labelled(worker_env(stage, mode, small, overrides), signals)
         env.reset(seed=seed)
         return env
 
@@ -58,28 +55,24 @@ def _env_factory(stage: str, mode: str, small: bool, overrides: dict[str, Any], 
 
 
 def make_vec_env(spec: TrainSpec, stage: str, n_envs: int, normalize_reward: bool = False, gamma: float = 0.99,
-                 hazard_labels: bool = False, hazard_shaping: float = 0.0, hazard_guide: bool = False,
-                 guide_straight: bool = False):
+                 signals: Optional[dict[str, Any]] = None):
     """The training envs: ``n_envs`` workers (subprocesses when > 1), monitored, and with
     ``normalize_reward`` wrapped in VecNormalize on rewards only (the learner sees
-    scaled rewards; the callback logs the original ones). ``hazard_labels`` adds the
-    auxiliary head's ``obs["hazard"]``, ``hazard_shaping`` > 0 the shaping reward of that
-    weight (the learner sees it; the callback logs the env's reward without it),
-    ``hazard_guide`` the ``guide_turn`` term's ``obs["guide"]``, ``guide_straight`` the
-    ``guide_straight`` term's ``obs["guide_straight"]`` (agents/aux_hazard.py)."""
+    scaled rewards; the callback logs the original ones). ``signals`` (None: none) wraps each
+    env in :class:`agents.aux_hazard.HazardLabels` with those keyword arguments: the auxiliary
+    head's labels, the shaping reward (the learner sees it; the callback logs the env's reward
+    without it) and the guidance terms' labels (:func:`agents.aux_hazard.training_signals`)."""
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor, VecNormalize
 
     ov = {"new_map_every": spec.new_map_every, **spec.overrides}
-    fns = [_env_factory(stage, spec.mode, spec.small, ov, spec.seed + 1000 * i, hazard_labels, hazard_shaping, gamma,
-                        hazard_guide, guide_straight) for i in range(n_envs)]
+    fns = [_env_factory(stage, spec.mode, spec.small, ov, spec.seed + 1000 * i, signals) for i in range(n_envs)]
     if n_envs > 1:
         vec = SubprocVecEnv(fns, start_method="forkserver")
     else:
         # in-process env keeps Ctrl-C for the trainer: don't ignore SIGINT here
         from lunar_demo.curricula import make_env
 
-        vec = DummyVecEnv([lambda: _labelled(make_env(stage, mode=spec.mode, small=spec.small, overrides=ov),
-                                             hazard_labels, hazard_shaping, gamma, hazard_guide, guide_straight)])
+        vec = DummyVecEnv([lambda: _labelled(make_env(stage, mode=spec.mode, small=spec.small, overrides=ov), signals)])
     vec = VecMonitor(vec)
     vec.seed(spec.seed)
     if normalize_reward:

@@ -183,6 +183,9 @@ SETTINGS: tuple[Setting, ...] = (
     S("ppo.guide_straight", float, 0.0, 100.0, None, "-", 0.0,
       "weight of a term raising the policy's probability of driving straight on where what its frames show "
       "leaves the way ahead clear and the local-seen planner would drive straight on (training only; 0: off)"),
+    S("ppo.guide_goal", float, 0.0, 100.0, None, "-", 0.0,
+      "weight of a term turning the policy, where what its frames show leaves the way ahead clear and the "
+      "local-seen planner turns towards the goal, to that planner's side (training only; 0: off)"),
     S("ppo.mirror_symmetry", float, 0.0, 100.0, None, "-", 0.0,
       "weight of a term pulling the policy on each step's mirror image (depth and lidar flipped, heading error "
       "and turn negated) toward the mirrored policy (training only; 0: off)"),

@@ -10,8 +10,8 @@ import pytest
 import torch as th
 
 from lunar_demo.agents.algos import ALGO_CLASSES, make_model, preset
-from lunar_demo.agents.aux_hazard import (GUIDE_KEY, HAZARD_KEY, STRAIGHT_KEY, HazardLabels, agent_space, auc,
-                                        mirror_actions, mirror_obs, n_labels, turn_sides)
+from lunar_demo.agents.aux_hazard import (GOAL_KEY, GUIDE_KEY, HAZARD_KEY, STRAIGHT_KEY, HazardLabels, agent_space, auc,
+                                        mirror_actions, mirror_obs, n_labels, training_signals, turn_sides)
 from lunar_demo.agents.store import load_policy
 from lunar_demo.agents.train import TrainSpec, train
 from lunar_demo.curricula import make_env as stage_env
@@ -327,20 +327,21 @@ def test_a_run_with_the_mirror_term_ships_a_plain_policy(tmp_path):
 
 
 # --------------------------------------------------------------- straight-on guidance (session 18)
-def _guidance_driving(hm, start, goal, steps=40):
-    """What the guide and the straight label say at each step of driving straight on, as a string:
-    S (straight on), L / R (turn), . (neither)."""
+def _guidance_driving(hm, start, goal, steps=40, to_goal=False):
+    """What the guide and the straight label (and with ``to_goal`` the goal label) say at each step
+    of driving straight on, as a string: S (straight on), L / R (turn), l / r (turn to the goal), . (none)."""
     from lunar_demo.agents.baselines import steer_action
 
-    env = HazardLabels(make_env(hm, mode="kinematic"), labels=False, guide=True, straight=True)
+    env = HazardLabels(make_env(hm, mode="kinematic"), labels=False, guide=True, straight=True, goal=to_goal)
     try:
         obs, _ = env.reset(seed=0, options={"start": start, "goal": goal})
         out = []
         for _ in range(steps):
             assert env.observation_space[STRAIGHT_KEY].contains(obs[STRAIGHT_KEY])
             s, g = obs[STRAIGHT_KEY][0], obs[GUIDE_KEY][0]
-            assert not (s and g)  # never both
-            out.append("S" if s else {1: "L", -1: "R", 0: "."}[int(g)])
+            c = obs[GOAL_KEY][0] if to_goal else 0.0
+            assert (s != 0) + (g != 0) + (c != 0) <= 1  # at most one term labels a step
+            out.append("S" if s else {1: "L", -1: "R"}[int(g)] if g else {1: "l", -1: "r", 0: "."}[int(c)])
             obs, _, terminated, truncated, _ = env.step(steer_action(0.0))
             if terminated or truncated:
                 break
@@ -407,3 +408,75 @@ def test_a_run_with_both_guides_ships_a_plain_policy(tmp_path):
     obs, _ = plain.reset(seed=1)
     assert 0 <= agent.act(obs, plain) < plain.action_space.n
     assert agent_space(HazardLabels(plain, straight=True).observation_space) == plain.observation_space
+
+
+# --------------------------------------------------------------- turn-to-the-goal guidance (session 19)
+def test_the_goal_label_marks_clear_ground_where_the_planner_turns_to_the_goal():
+    # yawed 0.5 rad left of the goal on flat ground: the planner turns right, and that is the label
+    seq = _guidance_driving(flat(40.0, 0.25), (0.0, 0.0, 0.5), (16.0, 0.0), to_goal=True)
+    assert set(seq) == {"r"}
+    assert set(_guidance_driving(flat(40.0, 0.25), (0.0, 0.0, -0.5), (16.0, 0.0), to_goal=True)) == {"l"}
+    assert set(_guidance_driving(flat(40.0, 0.25), (0.0, 0.0, 0.0), (16.0, 0.0), to_goal=True)) == {"S"}
+    # at the crater the turn guide labels the blocked steps, never the goal term
+    seq = _guidance_driving(crater_map(), (0.0, 1.5, 0.0), (16.0, 1.5), to_goal=True)
+    first_turn = seq.index("L")
+    assert seq.startswith("SSSS") and "l" not in seq[:first_turn] and "r" not in seq[:first_turn]
+
+
+def test_the_goal_term_turns_the_labelled_steps_to_their_side_and_holds_the_rest(tmp_path):
+    env = HazardLabels(stage_env("hazards", small=True), labels=False, goal=True)
+    cfg = preset("ppo", "fast", n_envs=1, n_steps=256, network="light", guide_goal=1.0)
+    model = make_model("ppo", cfg, env, seed=0, device="cpu", tensorboard_log=str(tmp_path / "tb"))
+    model.learn(256)
+    buf = model.rollout_buffer
+    n = buf.buffer_size * buf.n_envs
+    if not buf.generator_ready:
+        next(buf.get(n))
+    rng = np.random.default_rng(2)
+    side = rng.choice([0.0, 1.0], n)  # half the steps labelled "turn left" (a side the policy can learn for any step)
+    buf.observations[GOAL_KEY] = side.astype(np.float32).reshape(buf.observations[GOAL_KEY].shape)
+    with th.no_grad():
+        before = model._snapshot(buf, n)[0]
+    phases = [model.aux_phase() for _ in range(10)]
+    with th.no_grad():
+        after = model._snapshot(buf, n)[0]
+    sides = th.as_tensor(turn_sides())
+
+    def p_side(logp):
+        p = logp.exp()
+        toward = sides[None, :] == th.as_tensor(side, dtype=th.float32)[:, None]
+        return float((p * toward).sum(-1)[th.as_tensor(side != 0)].mean())
+
+    assert p_side(after) > p_side(before) + 0.2
+    assert phases[-1]["goal_after"] > 0.6 and phases[-1]["goal_nll"] < phases[0]["goal_nll"]
+    assert 0.4 < phases[0]["goal_guided"] < 0.6
+    assert max(p["kl"] for p in phases) < 0.05
+    header = (tmp_path / "aux_hazard.csv").read_text().splitlines()[0].split(",")
+    assert header == ["timesteps", "goal_nll", "goal_guided", "goal_before", "goal_after", "kl", "value_drift"]
+
+
+def test_the_settings_table_refuses_a_negative_goal_weight():
+    with pytest.raises(ConfigError, match="guide_goal"):
+        check_hyper("ppo", {"guide_goal": -1.0})
+
+
+def test_training_signals_map_the_presets_weights_to_the_env_wrapper():
+    assert training_signals(preset("ppo", "fast")) is None  # no term: no wrapper, the env unchanged
+    sig = training_signals(preset("ppo", "fast", guide_turn=1.0, guide_goal=0.5))
+    assert sig == dict(labels=False, shaping=0.0, gamma=preset("ppo", "fast").gamma, guide=True, straight=False,
+                       goal=True)
+    assert training_signals(preset("ppo", "fast", hazard_shaping=2.0))["shaping"] == 2.0
+
+
+def test_a_run_with_all_three_guides_ships_a_plain_policy(tmp_path):
+    s = train(_spec(tmp_path, "g", timesteps=256, hyper={"guide_turn": 1.0, "guide_straight": 1.0, "guide_goal": 1.0}))
+    assert s["done"]
+    header = (tmp_path / "g" / "aux_hazard.csv").read_text().splitlines()[0].split(",")
+    assert {"guide_nll", "straight_nll", "goal_nll", "goal_before", "goal_after"} <= set(header)
+    assert "guide_goal: 1.0" in (tmp_path / "g" / "config.yaml").read_text()
+    info = json.loads((tmp_path / "g" / "agent.json").read_text())
+    assert not {GOAL_KEY, STRAIGHT_KEY, GUIDE_KEY} & set(info["observation_space"])
+    plain = stage_env("scene1", small=True)
+    agent = load_policy(tmp_path / "g", plain.observation_space, plain.action_space)
+    obs, _ = plain.reset(seed=1)
+    assert 0 <= agent.act(obs, plain) < plain.action_space.n
