@@ -359,6 +359,20 @@ def test_the_straight_label_marks_clear_ground_the_planner_drives_straight_on_an
     assert seq.startswith("SSSS") and "S" not in seq[first_turn:]
 
 
+def _phases_with_labels(model, key, labels, phases=10):
+    """The policy's log-probabilities over the model's rollout before and after ``phases`` aux phases
+    with ``obs[key]`` set to ``labels`` (one per step), and each phase's figures."""
+    buf = model.rollout_buffer
+    n = buf.buffer_size * buf.n_envs
+    buf.observations[key] = labels.reshape(buf.observations[key].shape)
+    with th.no_grad():
+        before = model._snapshot(buf, n)[0]
+    out = [model.aux_phase() for _ in range(phases)]
+    with th.no_grad():
+        after = model._snapshot(buf, n)[0]
+    return before, out, after
+
+
 def test_the_straight_term_raises_straight_on_the_labelled_steps_and_holds_the_rest(tmp_path):
     env = HazardLabels(stage_env("hazards", small=True), labels=False, straight=True)
     cfg = preset("ppo", "fast", n_envs=1, n_steps=256, network="light", guide_straight=1.0)
@@ -371,12 +385,7 @@ def test_the_straight_term_raises_straight_on_the_labelled_steps_and_holds_the_r
         next(buf.get(n))
     straight = th.as_tensor(turn_sides() == 0)
     labelled = np.random.default_rng(1).random(n) < 1 / 3
-    buf.observations[STRAIGHT_KEY] = labelled.astype(np.float32).reshape(buf.observations[STRAIGHT_KEY].shape)
-    with th.no_grad():
-        before = model._snapshot(buf, n)[0]
-    phases = [model.aux_phase() for _ in range(10)]
-    with th.no_grad():
-        after = model._snapshot(buf, n)[0]
+    before, phases, after = _phases_with_labels(model, STRAIGHT_KEY, labelled.astype(np.float32))
 
     def p_straight(logp, mask):
         return float(logp.exp()[:, straight].sum(-1)[th.as_tensor(mask)].mean())
@@ -434,12 +443,7 @@ def test_the_goal_term_turns_the_labelled_steps_to_their_side_and_holds_the_rest
         next(buf.get(n))
     rng = np.random.default_rng(2)
     side = rng.choice([0.0, 1.0], n)  # half the steps labelled "turn left" (a side the policy can learn for any step)
-    buf.observations[GOAL_KEY] = side.astype(np.float32).reshape(buf.observations[GOAL_KEY].shape)
-    with th.no_grad():
-        before = model._snapshot(buf, n)[0]
-    phases = [model.aux_phase() for _ in range(10)]
-    with th.no_grad():
-        after = model._snapshot(buf, n)[0]
+    before, phases, after = _phases_with_labels(model, GOAL_KEY, side.astype(np.float32))
     sides = th.as_tensor(turn_sides())
 
     def p_side(logp):
