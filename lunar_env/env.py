@@ -83,7 +83,7 @@ class LunarRoverEnv(gym.Env):
     {"start": (x, y, yaw), "goal": (x, y)})`` fixes them; ``{"map_seed": s}`` draws a
     new map. A procedural map with no gentle ground near its centre (the centre in a
     crater) or no connected task is replaced by the next seed; ``env.map_seed`` says
-    which was used.
+    which was used, and the task is drawn as if the replacement had been asked for.
 
     ## Episode End
     Terminated on "goal", "collision", "attitude" or "out_of_map"; truncated on
@@ -405,7 +405,13 @@ class LunarRoverEnv(gym.Env):
         self._reset_episode_fields()
         start = goal = None
         both_given = "start" in options and "goal" in options
+        # A map that is replaced leaves no trace in the random state: every attempt draws
+        # from where the reset left it, so reset(seed=s) on the replacement map draws the
+        # same task and leaves the same state as the reset that replaced it.
+        state0 = self.np_random.bit_generator.state
         for attempt in range(MAP_REDRAWS + 1):
+            if attempt:
+                self.np_random.bit_generator.state = state0
             redraw = (self._fixed_map is None and attempt < MAP_REDRAWS and not both_given
                       and self.hm is not None and self.hm.provenance.kind == "procedural")
             try:

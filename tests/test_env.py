@@ -373,6 +373,15 @@ def test_a_map_with_its_centre_in_a_crater_is_replaced_by_the_next_seed():
     env = stage_env("scene3", mode="kinematic")
     _, info = env.reset(seed=0, options={"map_seed": 5})
     assert env.map_seed == 6 and info["task_connected"]
+    # The replaced map leaves no trace: the same seed on map 6 itself draws the same task
+    # and leaves the same random state (gymnasium's check_env asks this of reset(seed=)).
+    first = (env.start.copy(), env.goal.copy(), env.np_random.bit_generator.state)
+    env.reset()
+    env.reset(seed=0)  # map 6 is kept
+    assert env.map_seed == 6
+    np.testing.assert_array_equal(first[0], env.start)
+    np.testing.assert_array_equal(first[1], env.goal)
+    assert first[2] == env.np_random.bit_generator.state
     fixed = make_env(plane_map(60.0, slope_deg=30.0))  # a given map is never replaced
     with pytest.raises(TerrainError, match="gentler"):
         fixed.reset(seed=0)
