@@ -530,6 +530,9 @@ def eval_cmd(
     from lunar_demo.agents.evaluate import evaluate, format_eval
 
     _check_mode(mode)
+    if ".." in stage or "," in stage:
+        raise UserError(f"eval runs one stage, not '{stage}'; for several use compare, which takes a list or a "
+                        f"range: lunar-demo compare --agents NAME={agent} --stage {stage}")
     acts = _check_actions(actions, greedy)
     _check_agent_spec(agent)
     if against:

@@ -209,6 +209,9 @@ def test_eval_json_fields_clean_stdout_and_exit_codes(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "lunar_demo.app.cli", "eval", "--agent", str(tmp_path), "--stage", "scene1"],
                          capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert bad.returncode == 2 and "agent.json" in bad.stderr and "Traceback" not in bad.stderr
+    rng = subprocess.run([sys.executable, "-m", "lunar_demo.app.cli", "eval", "--agent", "straight", "--stage",
+                          "test1..test5"], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert rng.returncode == 2 and "compare --agents NAME=straight --stage test1..test5" in rng.stderr
 
 
 def test_same_seeds_same_tasks_for_every_agent():
