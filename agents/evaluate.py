@@ -15,6 +15,7 @@ exact p.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from pathlib import Path
 from typing import Any, Callable, Optional
@@ -182,31 +183,44 @@ class TrainedViewAgent:
       and roll / φ_max from the rover's state are appended to the 4-d state;
     - ``depth``: it was trained with another depth camera (tilt, mount, field of view):
       its own camera renders each frame from the rover's pose on the same height map,
-      into its own frame stack.
+      into its own frame stack; or with the env's camera and another number of
+      stacked frames (``depth.stack``): the env's newest frame goes into its own stack.
+
+    ``flat_frame`` (set by the ``flatdepth+`` probe, agents/probes.py): every frame of its
+    stack is this uint8 frame, its own camera's view of flat ground.
     """
 
-    def __init__(self, policy: PolicyAgent, attitude: bool = False, depth=None) -> None:
+    def __init__(self, policy: PolicyAgent, attitude: bool = False, depth=None, env_depth=None) -> None:
         self.policy = policy
         self.name = policy.name
         self.greedy = policy.greedy
         self.attitude = attitude
         self.depth_cfg = depth
+        #: it sees through the env's camera (only its stack differs): no second render
+        self._env_camera = depth is not None and env_depth is not None and \
+            dataclasses.replace(depth, stack=env_depth.stack) == env_depth
         self._camera = None
         self._stack: Optional[np.ndarray] = None
+        self.flat_frame: Optional[np.ndarray] = None
         #: [m] the last frame of its own camera (None: it sees the env's); the lab shows it.
         self.depth_m: Optional[np.ndarray] = None
 
     def reset(self, env, seed: int | None = None) -> None:
         self.policy.reset(env, seed)
 
-    def _frames(self, env) -> np.ndarray:
+    def _frames(self, env, obs) -> np.ndarray:
         from lunar_env.sensors import DepthCamera
 
-        if self._camera is None or self._camera.hm is not env.hm:
-            self._camera = DepthCamera(self.depth_cfg, env.hm)
-        st = env.state_rover
-        self.depth_m = self._camera.frame(st.position, st.rotation)
-        img = self._camera.encode(self.depth_m)
+        if self.flat_frame is not None:
+            img = self.flat_frame
+        elif self._env_camera:
+            img = obs["depth"][0]
+        else:
+            if self._camera is None or self._camera.hm is not env.hm:
+                self._camera = DepthCamera(self.depth_cfg, env.hm)
+            st = env.state_rover
+            self.depth_m = self._camera.frame(st.position, st.rotation)
+            img = self._camera.encode(self.depth_m)
         if self._stack is None or env.step_count == 0:  # the env fills its stack at reset
             self._stack = np.repeat(img[None], self.depth_cfg.stack, axis=0)
         else:
@@ -223,7 +237,7 @@ class TrainedViewAgent:
             extra = attitude_state(st.pitch_deg, st.roll_deg, r.theta_max, r.phi_max)
             obs["state"] = np.concatenate([obs["state"], extra])
         if self.depth_cfg is not None:
-            obs["depth"] = self._frames(env)
+            obs["depth"] = self._frames(env, obs)
         return self.policy.act(obs, env)
 
 
@@ -247,7 +261,7 @@ def _trained_depth(folder: Path, env):
 def load_for_env(folder: Path, env, greedy: bool | None = None):
     """A saved policy for ``env``, adapted (:class:`TrainedViewAgent`) when it was trained with
     pitch and roll in its state or with another depth camera (eval, compare and the lab)."""
-    from .store import AgentError, load_policy, read_agent_info
+    from .store import load_policy, read_agent_info
 
     space = env.observation_space
     want = read_agent_info(folder).get("observation_space", {}).get("state", {}).get("shape")
@@ -262,11 +276,10 @@ def load_for_env(folder: Path, env, greedy: bool | None = None):
         st = space["state"]
         spaces["state"] = gym.spaces.Box(np.concatenate([st.low, [-2.0, -2.0]]).astype(np.float32),
                                          np.concatenate([st.high, [2.0, 2.0]]).astype(np.float32), dtype=np.float32)
-    if depth is not None and (depth.stack, depth.height, depth.width) != space["depth"].shape:
-        raise AgentError(f"{folder}: trained on {depth.stack}×{depth.height}×{depth.width} depth frames, the env "
-                         f"gives {'×'.join(map(str, space['depth'].shape))}; evaluate it with its own --set depth.*")
+    if depth is not None:  # its own frames, at its own size and stack
+        spaces["depth"] = gym.spaces.Box(0, 255, (depth.stack, depth.height, depth.width), np.uint8)
     pol = load_policy(folder, gym.spaces.Dict(spaces), env.action_space, name=folder.name, greedy=greedy)
-    return TrainedViewAgent(pol, attitude=attitude, depth=depth)
+    return TrainedViewAgent(pol, attitude=attitude, depth=depth, env_depth=env.cfg.depth)
 
 
 def _policy_inside(agent) -> Optional[PolicyAgent]:

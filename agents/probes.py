@@ -13,18 +13,20 @@ from typing import Any
 import numpy as np
 
 
-def flat_ground_depth(env) -> np.ndarray:
-    """The uint8 depth frame ``env``'s camera sees standing level on flat ground.
+def flat_ground_depth(env, depth: Any = None) -> np.ndarray:
+    """The uint8 depth frame ``env``'s camera (or the camera ``depth``, a DepthConfig)
+    sees standing level on flat ground.
 
     Traced by a kinematic twin of ``env`` (same sensors and rover) on a flat map, so
-    mount, tilt, field of view and encoding are exactly the env's.
+    mount, tilt, field of view and encoding are exactly the camera's.
     """
     import dataclasses
 
     from lunar_env.env import LunarRoverEnv
     from lunar_env.terrain import flat
 
-    cfg = dataclasses.replace(env.cfg, mode="kinematic", connected_task_slope_deg=0.0)
+    cfg = dataclasses.replace(env.cfg, mode="kinematic", connected_task_slope_deg=0.0,
+                              depth=env.cfg.depth if depth is None else depth)
     size = max(2.0 * (cfg.goal_distance_m + cfg.start_radius_m + cfg.map_margin_m) + 4.0, 30.0)
     twin = LunarRoverEnv(config=cfg, heightmap=flat(size, 0.25))
     try:
@@ -34,8 +36,24 @@ def flat_ground_depth(env) -> np.ndarray:
         twin.close()
 
 
+def _own_camera_view(agent: Any) -> Any:
+    """The :class:`~agents.evaluate.TrainedViewAgent` inside ``agent``'s wrappers that renders
+    frames through a camera of its own (trained with another mount), or None."""
+    for _ in range(8):  # a wrapper chain is a few deep
+        if agent is None:
+            return None
+        if getattr(agent, "depth_cfg", None) is not None and not getattr(agent, "_env_camera", True):
+            return agent
+        agent = getattr(agent, "policy", None)
+    return None
+
+
 class FlatDepthAgent:
-    """Wraps an agent so that it sees only flat-ground depth frames (the lidar and state are kept)."""
+    """Wraps an agent so that it sees only flat-ground depth frames (the lidar and state are kept).
+
+    An agent trained with its own camera (another mount or tilt) gets its own camera's
+    flat-ground frame: it renders its frames itself, so replacing the env's would change nothing.
+    """
 
     def __init__(self, inner: Any, name: str | None = None) -> None:
         self.inner = inner
@@ -49,6 +67,9 @@ class FlatDepthAgent:
         key = (env.cfg.depth, env.cfg.rover)
         if self._frame is None or key != self._key:
             self._frame, self._key = flat_ground_depth(env), key
+            own = _own_camera_view(self.inner)
+            if own is not None:
+                own.flat_frame = flat_ground_depth(env, own.depth_cfg)
         self.inner.reset(env, seed)
 
     def act(self, obs: dict, env=None) -> int:

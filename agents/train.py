@@ -108,39 +108,57 @@ def _check_init(spec: TrainSpec, pcfg) -> None:
 
 
 def _init_from(model, spec: TrainSpec, vec) -> None:
-    """Load a saved agent's weights into ``model`` (checked by :func:`_check_init`)."""
-    from .store import AgentError, load_policy
+    """Load a saved agent's weights into ``model`` (checked by :func:`_check_init`).
 
-    from .store import read_agent_info
+    A parent whose observation is narrower seeds a wider child, which starts acting
+    exactly as its parent did:
+
+    - a parent trained on the paper's 4-d state seeds a policy whose state has more
+      components (``state_attitude``): the first layer after the extractor gets zero
+      weights on them (the state is the last block of the extractor's output);
+    - a parent trained on fewer stacked depth frames seeds one with more (``depth.stack``):
+      the first convolution gets zero weights on the older frames (index 0 is the newest).
+    """
+    import gymnasium as gym
+
+    from .store import AgentError, load_policy, read_agent_info
 
     space = vec.observation_space
-    parent_state = read_agent_info(Path(spec.init)).get("observation_space", {}).get("state", {}).get("shape")
+    parent = read_agent_info(Path(spec.init)).get("observation_space", {})
+    n_old = int((parent.get("state", {}).get("shape") or space["state"].shape)[0])
     n_new = int(space["state"].shape[0])
-    if parent_state and int(parent_state[0]) < n_new:
-        # A parent trained on the paper's 4-d state seeds a policy whose state has more
-        # components (state_attitude): the first layer after the extractor gets zero
-        # weights on them, so the child starts acting exactly as its parent did.
-        import gymnasium as gym
-
-        n_old = int(parent_state[0])
-        st = space["state"]
-        old_space = gym.spaces.Dict({**space.spaces, "state": gym.spaces.Box(st.low[:n_old], st.high[:n_old],
-                                                                             dtype=st.dtype)})
+    k_old = int((parent.get("depth", {}).get("shape") or space["depth"].shape)[0])
+    k_new = int(space["depth"].shape[0])
+    if (n_old, k_old) == (n_new, k_new) or n_old > n_new or k_old > k_new:
+        # the same spaces, or a parent wider than the child: load_policy loads it or names both spaces
+        src = load_policy(Path(spec.init), space, vec.action_space)
+        model.policy.load_state_dict(src.model.policy.state_dict())
+    else:
+        st, dp = space["state"], space["depth"]
+        old_space = gym.spaces.Dict({
+            **space.spaces,
+            "state": gym.spaces.Box(st.low[:n_old], st.high[:n_old], dtype=st.dtype),
+            "depth": gym.spaces.Box(0, 255, (k_old, *dp.shape[1:]), dp.dtype),
+        })
         src = load_policy(Path(spec.init), old_space, vec.action_space).model.policy.state_dict()
         dst = model.policy.state_dict()
         for k, v in src.items():
-            if dst[k].shape != v.shape:
-                if not (v.ndim == 2 and dst[k].shape[0] == v.shape[0] and dst[k].shape[1] == v.shape[1] + n_new - n_old):
-                    raise AgentError(f"--init {spec.init}: cannot widen {k} from {tuple(v.shape)} to {tuple(dst[k].shape)}")
-                w = dst[k].new_zeros(dst[k].shape)
-                w[:, :v.shape[1]] = v  # the state is the last block of the extractor's output
-                src[k] = w
+            want = tuple(dst[k].shape)
+            if want == tuple(v.shape):
+                continue
+            if v.ndim == 2 and want == (v.shape[0], v.shape[1] + n_new - n_old):
+                w = dst[k].new_zeros(want)
+                w[:, :v.shape[1]] = v  # the state's new components are the extractor's last outputs
+            elif v.ndim == 4 and want == (v.shape[0], v.shape[1] + k_new - k_old, *v.shape[2:]):
+                w = dst[k].new_zeros(want)
+                w[:, :v.shape[1]] = v  # the older frames come after the parent's
+            else:
+                raise AgentError(f"--init {spec.init}: cannot widen {k} from {tuple(v.shape)} to {want}")
+            src[k] = w
         model.policy.load_state_dict(src)
-    else:
-        src = load_policy(Path(spec.init), space, vec.action_space)
-        model.policy.load_state_dict(src.model.policy.state_dict())
     if spec.algo == "dqn":
         model.q_net_target.load_state_dict(model.q_net.state_dict())
+
 
 def rollout_steps(algo: str, pcfg) -> int:
     """Env steps SB3 takes between two checks of the budget: PPO collects whole rollouts

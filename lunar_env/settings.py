@@ -132,6 +132,8 @@ SETTINGS: tuple[Setting, ...] = (
       label="Dynamics", choices=("physics", "kinematic"), browser=True),
     S("state_attitude", bool, paper=False, help="state gains pitch and roll (6-d instead of the paper's 4-d)"),
     S("depth.enabled", bool, paper=True, help="False: the depth stack stays at max range"),
+    S("depth.stack", int, 1, 16, 1, "frames", 4, "depth frames stacked in the observation, newest first (§3.2: 4); "
+      "more frames remember the ground longer"),
     # The camera's mount: the paper gives a Kinect on the rover's front, no height or tilt.
     S("depth.mount_height_m", float, 0.0, 3.0, 0.05, "m", None, "depth camera height above the chassis origin"),
     S("depth.tilt_deg", float, -30.0, 80.0, 1.0, "deg", None, "depth camera's downward tilt of the optical axis"),

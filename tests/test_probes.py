@@ -65,3 +65,22 @@ def test_flatdepth_agents_resolve_and_evaluate_through_the_cli():
     bad = CliRunner().invoke(app, ["eval", "--agent", "flatdepth+nope", "--stage", "scene1", "--small"])
     # refused before any env is built, naming the bad part (the CLI entry point exits 2 on it)
     assert bad.exit_code != 0 and "nope" in str(bad.exception) and "flatdepth+AGENT" in str(bad.exception)
+
+
+def test_flatdepth_feeds_an_agent_with_its_own_camera_that_cameras_flat_frame():
+    """The shipped ppo_scene2 sees through its own 1 m / 35° camera: the probe must flatten
+    the frames that camera renders, not the env's (which the agent never reads)."""
+    from lunar_demo.agents.evaluate import TrainedViewAgent, make_agent, run_episode
+
+    env = stage_env("scene2", small=True, mode="kinematic")
+    agent = make_agent("flatdepth+ppo_scene2", env, greedy=True)
+    view = agent.inner
+    assert isinstance(view, TrainedViewAgent) and view.depth_cfg != env.cfg.depth
+    seen = []
+    inner_act = view.policy.act
+    view.policy.act = lambda obs, env=None: (seen.append(obs["depth"].copy()), inner_act(obs, env))[1]
+    run_episode(env, agent, seed=3, map_seed=11)
+    own_flat = flat_ground_depth(env, view.depth_cfg)
+    assert not np.array_equal(own_flat, flat_ground_depth(env))  # another camera, another flat frame
+    assert len(seen) > 3 and all((d == own_flat).all() for d in seen)
+    env.close()

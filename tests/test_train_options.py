@@ -179,3 +179,64 @@ def test_an_agent_trained_with_another_camera_sees_through_its_own_in_a_shared_e
         s.close()
     shared.close()
     own_env.close()
+
+
+def test_a_four_frame_parent_seeds_a_longer_depth_stack_child_that_acts_alike(tmp_path):
+    from lunar_demo.agents.store import load_policy
+
+    train(_spec(tmp_path, "four", timesteps=64, hyper={"separate_networks": True}))
+    train(_spec(tmp_path, "eight", timesteps=2, init=str(tmp_path / "four"), overrides={"depth": {"stack": 8}},
+                hyper={"separate_networks": True, "n_steps": 2, "batch_size": 2, "n_epochs": 1,
+                       "actor_lr": 1e-12, "critic_lr": 1e-12}))
+    e4 = stage_env("scene2", small=True)
+    e8 = stage_env("scene2", small=True, overrides={"depth": {"stack": 8}})
+    assert e8.observation_space["depth"].shape == (8, 80, 80)
+    parent = load_policy(tmp_path / "four", e4.observation_space, e4.action_space, greedy=True)
+    child = load_policy(tmp_path / "eight", e8.observation_space, e8.action_space, greedy=True)
+    obs, _ = e4.reset(seed=5)
+    rng = np.random.default_rng(0)
+    older = rng.integers(0, 256, (4, 80, 80), dtype=np.uint8)
+    o8 = {**obs, "depth": np.concatenate([obs["depth"], older])}
+    with th.no_grad():
+        v8, lp8, _ = child.model.policy.evaluate_actions(*_batch(child, o8))
+        v4, lp4, _ = parent.model.policy.evaluate_actions(*_batch(parent, obs))
+    # the older frames start with zero weight: the child's value and policy are the parent's
+    assert float(v8) == pytest.approx(float(v4), abs=1e-4)
+    assert float(lp8) == pytest.approx(float(lp4), abs=1e-4)
+    w = child.model.policy.pi_features_extractor.depth.conv[0].weight.detach()
+    assert w.shape[1] == 8 and float(w[:, 4:].abs().max()) < 1e-6 < float(w[:, :4].abs().max())
+    # the other way round is refused, naming both spaces
+    with pytest.raises(AgentError, match="observation space"):
+        train(_spec(tmp_path, "back", timesteps=64, init=str(tmp_path / "eight"), hyper={"separate_networks": True}))
+    e4.close()
+    e8.close()
+
+
+def test_a_longer_stack_agent_drives_a_four_frame_env_as_it_drives_its_own(tmp_path):
+    """The env's camera, more frames: the adapter stacks the env's newest frame itself."""
+    from lunar_demo.agents.evaluate import TrainedViewAgent, make_agent, run_episode
+    from lunar_demo.agents.store import load_policy
+
+    longer = {"depth": {"stack": 6}}
+    train(_spec(tmp_path, "six", timesteps=64, overrides=longer))
+    shared = stage_env("scene2", small=True)
+    own_env = stage_env("scene2", small=True, overrides=longer)
+    adapted = make_agent(str(tmp_path / "six"), shared, greedy=True)
+    assert isinstance(adapted, TrainedViewAgent) and adapted._env_camera and adapted.depth_cfg.stack == 6
+    own = load_policy(tmp_path / "six", own_env.observation_space, own_env.action_space, greedy=True)
+    seen = []
+    inner_act = adapted.policy.act
+    adapted.policy.act = lambda obs, env=None: (seen.append(obs["depth"].copy()), inner_act(obs, env))[1]
+    a = run_episode(shared, adapted, seed=3, map_seed=11, record_path=True)
+    b = run_episode(own_env, own, seed=3, map_seed=11, record_path=True)
+    assert np.array_equal(a["path"], b["path"]) and a["termination"] == b["termination"]
+    assert seen[0].shape == (6, 80, 80) and adapted.depth_m is None  # no second camera rendered
+    shared.close()
+    own_env.close()
+
+
+def test_a_depth_stack_outside_its_range_is_refused_with_the_range():
+    from lunar_env.config import ConfigError
+
+    with pytest.raises(ConfigError, match=r"depth.stack must be .*between 1 and 16"):
+        stage_env("scene1", small=True, overrides={"depth": {"stack": 40}})
