@@ -112,7 +112,7 @@ def _batch(agent, obs):
 
 
 def test_a_state_attitude_agent_drives_a_paper_state_env_as_it_drives_its_own(tmp_path):
-    from lunar_demo.agents.evaluate import TrainedViewAgent, make_agent, run_episode
+    from lunar_demo.agents.evaluate import TrainedViewAgent, make_agent
     from lunar_demo.agents.store import load_policy
 
     train(_spec(tmp_path, "att", timesteps=64, overrides={"state_attitude": True}))
@@ -121,17 +121,29 @@ def test_a_state_attitude_agent_drives_a_paper_state_env_as_it_drives_its_own(tm
     adapted = make_agent(str(tmp_path / "att"), e4, greedy=True)
     assert isinstance(adapted, TrainedViewAgent) and adapted.attitude and adapted.depth_cfg is None
     own = load_policy(tmp_path / "att", e6.observation_space, e6.action_space, greedy=True)
-    a = run_episode(e4, adapted, seed=3, map_seed=11, record_path=True)
-    b = run_episode(e6, own, seed=3, map_seed=11, record_path=True)
-    assert np.array_equal(a["path"], b["path"]) and a["termination"] == b["termination"]
+    _drives_alike(adapted, e4, own, e6)
     e4.close()
     e6.close()
+
+
+def _drives_alike(adapted, shared, own, own_env):
+    """Drive ``adapted`` in ``shared`` and ``own`` in its own env on one task; assert the same path and
+    ending, and return the depth stacks the adapted policy was given."""
+    from lunar_demo.agents.evaluate import run_episode
+
+    seen = []
+    inner_act = adapted.policy.act
+    adapted.policy.act = lambda obs, env=None: (seen.append(obs["depth"].copy()), inner_act(obs, env))[1]
+    a = run_episode(shared, adapted, seed=3, map_seed=11, record_path=True)
+    b = run_episode(own_env, own, seed=3, map_seed=11, record_path=True)
+    assert np.array_equal(a["path"], b["path"]) and a["termination"] == b["termination"]
+    return seen
 
 
 def test_an_agent_trained_with_another_camera_sees_through_its_own_in_a_shared_env(tmp_path):
     """A camera ablation is compared on the same env as every other agent: the adapter
     renders the agent's own camera, so it drives exactly as in its own env."""
-    from lunar_demo.agents.evaluate import TrainedViewAgent, make_agent, run_episode
+    from lunar_demo.agents.evaluate import TrainedViewAgent, make_agent
     from lunar_demo.agents.store import load_policy
 
     tilt = {"depth": {"tilt_deg": 8.0, "mount_height_m": 0.4}}
@@ -145,12 +157,7 @@ def test_an_agent_trained_with_another_camera_sees_through_its_own_in_a_shared_e
     snap = make_agent(str(tmp_path / "cam" / "after_scene1"), shared, greedy=True)
     assert isinstance(snap, TrainedViewAgent) and snap.depth_cfg == own_env.cfg.depth
     own = load_policy(tmp_path / "cam", own_env.observation_space, own_env.action_space, greedy=True)
-    seen = []
-    inner_act = adapted.policy.act
-    adapted.policy.act = lambda obs, env=None: (seen.append(obs["depth"].copy()), inner_act(obs, env))[1]
-    a = run_episode(shared, adapted, seed=3, map_seed=11, record_path=True)
-    b = run_episode(own_env, own, seed=3, map_seed=11, record_path=True)
-    assert np.array_equal(a["path"], b["path"]) and a["termination"] == b["termination"]
+    seen = _drives_alike(adapted, shared, own, own_env)
     # What it saw was its own camera's frames, not the shared env's.
     obs, _ = own_env.reset(seed=3, options={"map_seed": 11})
     assert np.array_equal(seen[0], obs["depth"])
@@ -214,7 +221,7 @@ def test_a_four_frame_parent_seeds_a_longer_depth_stack_child_that_acts_alike(tm
 
 def test_a_longer_stack_agent_drives_a_four_frame_env_as_it_drives_its_own(tmp_path):
     """The env's camera, more frames: the adapter stacks the env's newest frame itself."""
-    from lunar_demo.agents.evaluate import TrainedViewAgent, make_agent, run_episode
+    from lunar_demo.agents.evaluate import TrainedViewAgent, make_agent
     from lunar_demo.agents.store import load_policy
 
     longer = {"depth": {"stack": 6}}
@@ -224,12 +231,7 @@ def test_a_longer_stack_agent_drives_a_four_frame_env_as_it_drives_its_own(tmp_p
     adapted = make_agent(str(tmp_path / "six"), shared, greedy=True)
     assert isinstance(adapted, TrainedViewAgent) and adapted._env_camera and adapted.depth_cfg.stack == 6
     own = load_policy(tmp_path / "six", own_env.observation_space, own_env.action_space, greedy=True)
-    seen = []
-    inner_act = adapted.policy.act
-    adapted.policy.act = lambda obs, env=None: (seen.append(obs["depth"].copy()), inner_act(obs, env))[1]
-    a = run_episode(shared, adapted, seed=3, map_seed=11, record_path=True)
-    b = run_episode(own_env, own, seed=3, map_seed=11, record_path=True)
-    assert np.array_equal(a["path"], b["path"]) and a["termination"] == b["termination"]
+    seen = _drives_alike(adapted, shared, own, own_env)
     assert seen[0].shape == (6, 80, 80) and adapted.depth_m is None  # no second camera rendered
     shared.close()
     own_env.close()
