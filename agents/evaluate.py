@@ -205,6 +205,11 @@ class TrainedViewAgent:
         #: [m] the last frame of its own camera (None: it sees the env's); the lab shows it.
         self.depth_m: Optional[np.ndarray] = None
 
+    @property
+    def own_camera(self) -> bool:
+        """It renders its frames through a camera of its own (another mount, tilt or field of view)."""
+        return self.depth_cfg is not None and not self._env_camera
+
     def reset(self, env, seed: int | None = None) -> None:
         self.policy.reset(env, seed)
 
@@ -282,16 +287,20 @@ def load_for_env(folder: Path, env, greedy: bool | None = None):
     return TrainedViewAgent(pol, attitude=attitude, depth=depth, env_depth=env.cfg.depth)
 
 
-def _policy_inside(agent) -> Optional[PolicyAgent]:
-    """The saved policy an agent drives with, through any wrappers (``astar+``, ``flatdepth+``, its own
-    camera: ``astar-safe+ppo_scene2`` is waypoints around a :class:`TrainedViewAgent` around the policy), or None."""
+def inside(agent, match: Callable[[Any], bool]) -> Any:
+    """The first of ``agent`` and the agents it wraps (through ``.policy``: ``astar+``, ``flatdepth+``,
+    its own camera) that ``match`` accepts, or None."""
     for _ in range(8):  # a wrapper chain is a few deep; a cycle must not hang
-        if isinstance(agent, PolicyAgent):
+        if agent is None or match(agent):
             return agent
         agent = getattr(agent, "policy", None)
-        if agent is None:
-            return None
     return None
+
+
+def _policy_inside(agent) -> Optional[PolicyAgent]:
+    """The saved policy an agent drives with, through any wrappers (``astar-safe+ppo_scene2`` is
+    waypoints around a :class:`TrainedViewAgent` around the policy), or None."""
+    return inside(agent, lambda a: isinstance(a, PolicyAgent))
 
 
 def stochastic_policy(agent) -> Optional[PolicyAgent]:

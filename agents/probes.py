@@ -36,18 +36,6 @@ def flat_ground_depth(env, depth: Any = None) -> np.ndarray:
         twin.close()
 
 
-def _own_camera_view(agent: Any) -> Any:
-    """The :class:`~agents.evaluate.TrainedViewAgent` inside ``agent``'s wrappers that renders
-    frames through a camera of its own (trained with another mount), or None."""
-    for _ in range(8):  # a wrapper chain is a few deep
-        if agent is None:
-            return None
-        if getattr(agent, "depth_cfg", None) is not None and not getattr(agent, "_env_camera", True):
-            return agent
-        agent = getattr(agent, "policy", None)
-    return None
-
-
 class FlatDepthAgent:
     """Wraps an agent so that it sees only flat-ground depth frames (the lidar and state are kept).
 
@@ -67,7 +55,9 @@ class FlatDepthAgent:
         key = (env.cfg.depth, env.cfg.rover)
         if self._frame is None or key != self._key:
             self._frame, self._key = flat_ground_depth(env), key
-            own = _own_camera_view(self.inner)
+            from .evaluate import inside
+
+            own = inside(self.inner, lambda a: getattr(a, "own_camera", False))
             if own is not None:
                 own.flat_frame = flat_ground_depth(env, own.depth_cfg)
         self.inner.reset(env, seed)

@@ -146,15 +146,13 @@ def _init_from(model, spec: TrainSpec, vec) -> None:
             want = tuple(dst[k].shape)
             if want == tuple(v.shape):
                 continue
-            if v.ndim == 2 and want == (v.shape[0], v.shape[1] + n_new - n_old):
-                w = dst[k].new_zeros(want)
-                w[:, :v.shape[1]] = v  # the state's new components are the extractor's last outputs
-            elif v.ndim == 4 and want == (v.shape[0], v.shape[1] + k_new - k_old, *v.shape[2:]):
-                w = dst[k].new_zeros(want)
-                w[:, :v.shape[1]] = v  # the older frames come after the parent's
-            else:
+            # a linear layer reading the state (its new components are the extractor's last outputs)
+            # or a convolution reading the depth stack (the older frames come after the parent's)
+            extra = {2: n_new - n_old, 4: k_new - k_old}.get(v.ndim)
+            if extra is None or want != (v.shape[0], v.shape[1] + extra, *v.shape[2:]):
                 raise AgentError(f"--init {spec.init}: cannot widen {k} from {tuple(v.shape)} to {want}")
-            src[k] = w
+            src[k] = dst[k].new_zeros(want)
+            src[k][:, :v.shape[1]] = v
         model.policy.load_state_dict(src)
     if spec.algo == "dqn":
         model.q_net_target.load_state_dict(model.q_net.state_dict())
