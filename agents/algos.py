@@ -69,6 +69,9 @@ class PPOPreset:
     # flipped, heading error and turn negated) toward the mirrored policy (agents/aux_hazard.py);
     # 0 turns it off.
     mirror_symmetry: float = 0.0  # [-] weight of the mirror term's cross-entropy
+    # The state vector ends with the hazard fan: the steepest measured ground the rover's own
+    # sensors returned in the last K steps along each of 25 headings (agents/seen_fan.py); 0: off.
+    seen_fan: int = 0  # [steps] memory of the fan's returns
 
 
 @dataclass(frozen=True)
@@ -122,7 +125,11 @@ def preset(algo: str, name: str, **overrides: Any):
     bad = set(overrides) - valid
     if bad:
         raise ConfigError(f"unknown {algo} setting(s) {sorted(bad)}; valid: {', '.join(sorted(valid))}")
-    return dataclasses.replace(p, **{k: v for k, v in overrides.items() if v is not None})
+    out = dataclasses.replace(p, **{k: v for k, v in overrides.items() if v is not None})
+    if getattr(out, "seen_fan", 0) and getattr(out, "mirror_symmetry", 0.0) > 0:
+        raise ConfigError("seen_fan and mirror_symmetry cannot be combined: the mirror term does not flip the "
+                          "hazard fan; drop one of --hp seen_fan, --hp mirror_symmetry")
+    return out
 
 
 class DualLrActorCriticPolicy(ActorCriticPolicy):

@@ -308,6 +308,71 @@ class LocalPlannerAgent:
         return local_decision(env, self.cfg)
 
 
+def point_moments(xyz: np.ndarray, hm: HeightMap) -> tuple[np.ndarray, np.ndarray]:
+    """The returns' moments per map cell, for plane fits (:func:`fitted_slope`).
+
+    Args:
+        xyz: (N, 3) [m] world points inside the map.
+        hm: the map whose cells bin them.
+
+    Returns:
+        (cells (K,) flat indices j·nx + i, sorted; moments (K, 9): n, Σx, Σy, Σx², Σxy, Σy², Σz, Σxz, Σyz,
+        with x, y relative to each cell's centre).
+    """
+    i, j = hm.index_of_xy(xyz[:, 0], xyz[:, 1])
+    dx = xyz[:, 0] - (hm.origin[0] + i * hm.cell)
+    dy = xyz[:, 1] - (hm.origin[1] + j * hm.cell)
+    z = xyz[:, 2].astype(np.float64)
+    cells, inv = np.unique(j * hm.nx + i, return_inverse=True)
+    cols = (np.ones_like(dx), dx, dy, dx * dx, dx * dy, dy * dy, z, dx * z, dy * z)
+    m = np.stack([np.bincount(inv, weights=c, minlength=len(cells)) for c in cols], axis=1)
+    return cells, m
+
+
+#: [m²·returns] ridge on the fitted gradient: a direction the returns do not span reads as level
+_RIDGE = 1e-4
+
+
+def fitted_slope(moments: np.ndarray, cell: float) -> np.ndarray:
+    """[deg] slope of the returns about each cell: the steepest of the planes fitted to the 4 blocks of
+    2 × 2 cells that hold it.
+
+    Args:
+        moments: (h, w, 9) per-cell moments (:func:`point_moments`) of a window of the map.
+        cell: [m] the cell size.
+
+    Returns:
+        (h, w) slopes; NaN where the cell itself holds no return. Each block's plane is the
+        least-squares z = a·x + b·y + d through its points (each moved into the centre
+        cell's frame), with a small ridge on (a, b), so a block whose returns lie on a line
+        (a lidar scan) reads as level across it rather than as noise. A block spans two
+        cells, as the central differences of the map's own slope do; a plane through 3 × 3
+        cells flattened crater walls (on scene3, ground of 15–20° read 13° on average).
+    """
+    h, w, _ = moments.shape
+    pad = np.pad(moments, ((1, 1), (1, 1), (0, 0)))
+    moved = {}
+    for oy in (-1, 0, 1):
+        for ox in (-1, 0, 1):
+            n, sx, sy, sxx, sxy, syy, sz, sxz, syz = np.moveaxis(pad[1 + oy:1 + oy + h, 1 + ox:1 + ox + w], 2, 0)
+            ax, ay = ox * cell, oy * cell
+            moved[oy, ox] = np.stack([n, sx + ax * n, sy + ay * n, sxx + 2 * ax * sx + ax * ax * n,
+                                      sxy + ax * sy + ay * sx + ax * ay * n, syy + 2 * ay * sy + ay * ay * n,
+                                      sz, sxz + ax * sz, syz + ay * sz], axis=2)
+    out = np.zeros((h, w))
+    for oy in (-1, 1):
+        for ox in (-1, 1):
+            n, sx, sy, sxx, sxy, syy, sz, sxz, syz = np.moveaxis(
+                moved[0, 0] + moved[oy, 0] + moved[0, ox] + moved[oy, ox], 2, 0)
+            A = np.stack([np.stack([sxx + _RIDGE, sxy, sx], -1), np.stack([sxy, syy + _RIDGE, sy], -1),
+                          np.stack([sx, sy, np.maximum(n, 1.0)], -1)], -2)
+            rhs = np.stack([sxz, syz, sz], -1)[..., None]
+            a, b = np.moveaxis(np.linalg.solve(A, rhs)[..., 0], -1, 0)[:2]
+            out = np.maximum(out, np.degrees(np.arctan(np.hypot(a, b))))
+    out[moments[..., 0] == 0] = np.nan
+    return out
+
+
 class SeenLocalPlannerAgent(LocalPlannerAgent):
     """The local planner limited to the ground its own sensors returned (``local-seen``).
 
@@ -320,21 +385,29 @@ class SeenLocalPlannerAgent(LocalPlannerAgent):
     holds, so it bounds what a policy could reach with perfect perception of its own
     sensors; ``memory_steps=0`` keeps every mark of the episode (a mapping rover).
 
+    With ``measured`` it knows no more than the returns themselves: a marked cell's slope
+    is the steepest of the planes fitted to the returns (of the remembered steps) in the
+    2 × 2 blocks of cells that hold it (:func:`fitted_slope`). This is what a rover can compute from its own
+    point cloud (the policy's hazard-fan input, agents/seen_fan.py); without it the
+    planner reads the true slope of the marked cells.
+
     Args:
         cfg, overrides: as :class:`LocalPlannerAgent`.
         memory_steps: steps whose returns are remembered, the current one included;
             None: the env's ``depth.stack``; 0: the whole episode.
+        measured: slopes from the returns' heights instead of the true map.
     """
 
     name = "local-seen"
 
     def __init__(self, cfg: LocalPlannerConfig | None = None, memory_steps: int | None = None,
-                 **overrides: Any) -> None:
+                 measured: bool = False, **overrides: Any) -> None:
         super().__init__(cfg, **overrides)
         if memory_steps is not None and memory_steps < 0:
             raise ValueError(f"memory_steps must be ≥ 0 (0: the whole episode), got {memory_steps}")
         self.memory_steps = memory_steps
-        self.name = "local-seen" if memory_steps is None else f"local-seen:{memory_steps}"
+        self.measured = bool(measured)
+        self.name = ("local-seen" if memory_steps is None else f"local-seen:{memory_steps}") + ("m" if measured else "")
         self._hm: HeightMap | None = None
 
     def reset(self, env: Any, seed: int | None = None) -> None:
@@ -344,6 +417,8 @@ class SeenLocalPlannerAgent(LocalPlannerAgent):
         self._hm = u.hm
         self._keep = u.cfg.depth.stack if self.memory_steps is None else self.memory_steps
         self._count = np.zeros(u.hm.heights.shape, np.int32)  # marks per cell in the window
+        #: (cells, moments) of each remembered step's returns (``measured``: :func:`point_moments`)
+        self._moments: deque[tuple[np.ndarray, np.ndarray]] = deque()
         self._marks: deque[np.ndarray] = deque()
         self._seen_step = -1
 
@@ -351,21 +426,33 @@ class SeenLocalPlannerAgent(LocalPlannerAgent):
         """(ny, nx) bool: the cells the planner currently knows."""
         return self._count > 0
 
-    def _look(self, u: Any) -> None:
-        """Mark the cells this step's depth frame and lidar scan landed on (once per step)."""
+    def _look(self, u: Any, camera: Any = None, depth_m: np.ndarray | None = None) -> None:
+        """Mark the cells this step's depth frame and lidar scan landed on (once per step).
+
+        ``camera`` and ``depth_m``: a depth camera of the agent's own and its frame [m], in
+        place of the env's (an agent trained on another camera, agents/evaluate.py);
+        ``camera=False``: no depth returns at all, the lidar's only (the flat-depth probe)."""
         step = u.step_count
         if step == self._seen_step:
             return
         self._seen_step = step
         st = u.state_rover
         pts = [u._lidar.endpoints(st.position, st.rotation, u._ranges)[u._ranges < u.cfg.lidar.range_max_m - 1e-6]]
-        if u.cfg.depth.enabled:
-            hit = u._depth_m < u.cfg.depth.range_max_m - 1e-6
-            pts.append(u._depth.points(st.position, st.rotation, u._depth_m)[hit])
-        xy = np.concatenate(pts)[:, :2]
-        xy = xy[u.hm.contains(xy[:, 0], xy[:, 1])]
-        i, j = u.hm.index_of_xy(xy[:, 0], xy[:, 1])
-        cells = np.unique(j * u.hm.nx + i)
+        if camera is None:
+            camera, depth_m = (u._depth, u._depth_m) if u.cfg.depth.enabled else (False, None)
+        if camera is not False:
+            hit = depth_m < camera.cfg.range_max_m - 1e-6
+            pts.append(camera.points(st.position, st.rotation, depth_m)[hit])
+        xyz = np.concatenate(pts)
+        xyz = xyz[u.hm.contains(xyz[:, 0], xyz[:, 1])]
+        if self.measured:
+            cells, m = point_moments(xyz, u.hm)
+            self._moments.append((cells, m))
+            if self._keep and len(self._moments) > self._keep:
+                self._moments.popleft()
+        else:
+            i, j = u.hm.index_of_xy(xyz[:, 0], xyz[:, 1])
+            cells = np.unique(j * u.hm.nx + i)
         self._count.reshape(-1)[cells] += 1
         self._marks.append(cells)
         if self._keep and len(self._marks) > self._keep:
@@ -377,7 +464,12 @@ class SeenLocalPlannerAgent(LocalPlannerAgent):
         x, y = float(u.state_rover.position[0]), float(u.state_rover.position[1])
         reach = cfg.lookahead_m + cfg.half_width_m + 2 * hm.cell
         (i0, i1), (j0, j1) = hm.index_of_xy(np.array([x - reach, x + reach]), np.array([y - reach, y + reach]))
-        window = np.where(self._count[j0:j1 + 1, i0:i1 + 1] > 0, slope_map(hm)[j0:j1 + 1, i0:i1 + 1], 0.0)
+        seen = self._count[j0:j1 + 1, i0:i1 + 1] > 0
+        if self.measured:
+            slope = fitted_slope(self._window_moments(hm, i0, i1, j0, j1), hm.cell)
+        else:
+            slope = slope_map(hm)[j0:j1 + 1, i0:i1 + 1]
+        window = np.where(seen, slope, 0.0)
         corr = _dilate(window, cfg.half_width_m, hm.cell)
 
         def slope_at(i: np.ndarray, j: np.ndarray) -> np.ndarray:
@@ -385,11 +477,24 @@ class SeenLocalPlannerAgent(LocalPlannerAgent):
 
         return slope_at
 
-    def decide(self, env: Any) -> LocalDecision:
+    def _window_moments(self, hm: HeightMap, i0: int, i1: int, j0: int, j1: int) -> np.ndarray:
+        """(j1 − j0 + 1, i1 − i0 + 1, 9) the remembered returns' moments over a window of cells."""
+        h, w = j1 - j0 + 1, i1 - i0 + 1
+        out = np.zeros((h * w, 9))
+        if self._moments:
+            cells = np.concatenate([c for c, _ in self._moments])
+            m = np.concatenate([m for _, m in self._moments])
+            i, j = cells % hm.nx - i0, cells // hm.nx - j0
+            inside = (i >= 0) & (i < w) & (j >= 0) & (j < h)
+            np.add.at(out, j[inside] * w + i[inside], m[inside])
+        return out.reshape(h, w, 9)
+
+    def decide(self, env: Any, camera: Any = None, depth_m: np.ndarray | None = None) -> LocalDecision:
+        """The planner's decision on what it has seen (``camera``, ``depth_m``: see :meth:`_look`)."""
         u = getattr(env, "unwrapped", env)
         if u.hm is not self._hm:
             self.reset(env)
-        self._look(u)
+        self._look(u, camera, depth_m)
         return local_decision(u, self.cfg, slope_at=self._slope_at(u))
 
     def act(self, obs: Any, env: Any) -> int:

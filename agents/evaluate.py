@@ -62,7 +62,8 @@ BUILTIN_AGENTS = {
     "astar-safe": "A* with a 15° slope limit and a slope cost",
     "local": "privileged local planner: the true slope a few metres ahead",
     "local-seen": "the local planner knowing only the ground its depth camera and lidar returned in the last 4 steps "
-                  "(local-seen:K: the last K steps; local-seen:0: the whole episode)",
+                  "(local-seen:K: the last K steps; local-seen:0: the whole episode; local-seen:Km: slopes measured "
+                  "from the returns' heights instead of the true map)",
     "straight": "steers at the goal, blind to the terrain (the floor)",
     "random": "uniformly random actions",
 }
@@ -93,19 +94,21 @@ def waypoint_prefix(spec: str) -> str:
 
 
 def seen_memory(spec: str) -> int | None | bool:
-    """``local-seen`` → None (the depth stack's steps), ``local-seen:K`` → K; False for any other spec.
+    """``local-seen`` → None (the depth stack's steps), ``local-seen:K`` (or ``local-seen:Km``, slopes
+    measured from the returns) → K; False for any other spec.
 
     Raises:
-        ValueError: ``local-seen:`` followed by anything but a whole number ≥ 0.
+        ValueError: ``local-seen:`` followed by anything but a whole number ≥ 0 (and an optional ``m``).
     """
     if spec == "local-seen":
         return None
     if not spec.startswith("local-seen:"):
         return False
-    k = spec[len("local-seen:"):]
+    k = spec[len("local-seen:"):].removesuffix("m")
     if not k.isdigit():
         raise ValueError(f"agent '{spec}': local-seen:K needs K, the steps of sensor returns it remembers, "
-                         "a whole number ≥ 0 (0: the whole episode), e.g. local-seen:8")
+                         "a whole number ≥ 0 (0: the whole episode), e.g. local-seen:8, and an optional m for "
+                         "slopes measured from the returns' heights, e.g. local-seen:16m")
     return int(k)
 
 
@@ -159,7 +162,7 @@ def _make_agent(spec: str, env, seed: int = 0, greedy: bool | None = None):
     if memory is not False:
         from .baselines import SeenLocalPlannerAgent
 
-        return SeenLocalPlannerAgent(memory_steps=memory)
+        return SeenLocalPlannerAgent(memory_steps=memory, measured=spec.endswith("m"))
     prefix = waypoint_prefix(spec)
     if prefix:
         from .hierarchical import WaypointPolicyAgent
@@ -184,17 +187,25 @@ class TrainedViewAgent:
     - ``depth``: it was trained with another depth camera (tilt, mount, field of view):
       its own camera renders each frame from the rover's pose on the same height map,
       into its own frame stack; or with the env's camera and another number of
-      stacked frames (``depth.stack``): the env's newest frame goes into its own stack.
+      stacked frames (``depth.stack``): the env's newest frame goes into its own stack;
+    - ``fan``: it was trained with the hazard fan (``--hp seen_fan=K``, agents/seen_fan.py): the
+      fan is built from what its own camera (or the env's, when it has none of its own) and the
+      env's lidar returned, and appended to the state.
 
     ``flat_frame`` (set by the ``flatdepth+`` probe, agents/probes.py): every frame of its
-    stack is this uint8 frame, its own camera's view of flat ground.
+    stack is this uint8 frame, its own camera's view of flat ground. ``fan_blind`` (set by the
+    same probe): the hazard fan is built from the lidar's returns alone.
     """
 
-    def __init__(self, policy: PolicyAgent, attitude: bool = False, depth=None, env_depth=None) -> None:
+    def __init__(self, policy: PolicyAgent, attitude: bool = False, depth=None, env_depth=None, fan: int = 0) -> None:
         self.policy = policy
         self.name = policy.name
         self.greedy = policy.greedy
         self.attitude = attitude
+        from .seen_fan import FanPerception
+
+        self.fan = FanPerception(fan) if fan else None
+        self.fan_blind = False
         self.depth_cfg = depth
         #: it sees through the env's camera (only its stack differs): no second render
         self._env_camera = depth is not None and env_depth is not None and \
@@ -212,6 +223,8 @@ class TrainedViewAgent:
 
     def reset(self, env, seed: int | None = None) -> None:
         self.policy.reset(env, seed)
+        if self.fan is not None:
+            self.fan.reset(env)
 
     def _frames(self, env, obs) -> np.ndarray:
         from lunar_env.sensors import DepthCamera
@@ -243,6 +256,13 @@ class TrainedViewAgent:
             obs["state"] = np.concatenate([obs["state"], extra])
         if self.depth_cfg is not None:
             obs["depth"] = self._frames(env, obs)
+        if self.fan is not None:
+            if self.fan_blind:
+                camera, depth_m = False, None
+            else:
+                camera, depth_m = (self._camera, self.depth_m) if self.own_camera else (None, None)
+            extra = self.fan.fan(env, camera, depth_m)
+            obs["state"] = np.concatenate([obs["state"], extra])
         return self.policy.act(obs, env)
 
 
@@ -266,25 +286,33 @@ def _trained_depth(folder: Path, env):
 def load_for_env(folder: Path, env, greedy: bool | None = None):
     """A saved policy for ``env``, adapted (:class:`TrainedViewAgent`) when it was trained with
     pitch and roll in its state or with another depth camera (eval, compare and the lab)."""
+    from .seen_fan import FanPerception
     from .store import load_policy, read_agent_info
 
     space = env.observation_space
-    want = read_agent_info(folder).get("observation_space", {}).get("state", {}).get("shape")
-    attitude = want == [6] and space["state"].shape == (4,)
+    info = read_agent_info(folder)
+    fan = int(info.get("preset", {}).get("seen_fan", 0) or 0)
+    want = info.get("observation_space", {}).get("state", {}).get("shape")
+    n_fan = FanPerception(fan).size if fan else 0
+    attitude = want is not None and want[0] - n_fan == 6 and space["state"].shape == (4,)
     depth = _trained_depth(folder, env)
-    if not attitude and depth is None:
+    if not attitude and depth is None and not fan:
         return load_policy(folder, space, env.action_space, name=folder.name, greedy=greedy)
     import gymnasium as gym
+
+    from .seen_fan import fan_state_space
 
     spaces = dict(space.spaces)
     if attitude:
         st = space["state"]
         spaces["state"] = gym.spaces.Box(np.concatenate([st.low, [-2.0, -2.0]]).astype(np.float32),
                                          np.concatenate([st.high, [2.0, 2.0]]).astype(np.float32), dtype=np.float32)
+    if fan:
+        spaces["state"] = fan_state_space(spaces["state"], n_fan)
     if depth is not None:  # its own frames, at its own size and stack
         spaces["depth"] = gym.spaces.Box(0, 255, (depth.stack, depth.height, depth.width), np.uint8)
     pol = load_policy(folder, gym.spaces.Dict(spaces), env.action_space, name=folder.name, greedy=greedy)
-    return TrainedViewAgent(pol, attitude=attitude, depth=depth, env_depth=env.cfg.depth)
+    return TrainedViewAgent(pol, attitude=attitude, depth=depth, env_depth=env.cfg.depth, fan=fan)
 
 
 def inside(agent, match: Callable[[Any], bool]) -> Any:

@@ -41,6 +41,7 @@ class FlatDepthAgent:
 
     An agent trained with its own camera (another mount or tilt) gets its own camera's
     flat-ground frame: it renders its frames itself, so replacing the env's would change nothing.
+    An agent with the hazard fan (agents/seen_fan.py) builds its fan from the lidar alone.
     """
 
     def __init__(self, inner: Any, name: str | None = None) -> None:
@@ -60,6 +61,9 @@ class FlatDepthAgent:
             own = inside(self.inner, lambda a: getattr(a, "own_camera", False))
             if own is not None:
                 own.flat_frame = flat_ground_depth(env, own.depth_cfg)
+            fan = inside(self.inner, lambda a: getattr(a, "fan", None) is not None)
+            if fan is not None:
+                fan.fan_blind = True
         self.inner.reset(env, seed)
 
     def act(self, obs: dict, env=None) -> int:

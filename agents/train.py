@@ -273,6 +273,9 @@ def check_run(spec: TrainSpec, resume: bool = False) -> tuple[TrainSpec, TrainSt
             raise TrainError(f"unknown --bc-expert {spec.bc_expert!r}; valid experts are: {', '.join(EXPERTS)}")
         if spec.dagger_iters < 0:
             raise TrainError(f"--dagger-iters must be ≥ 0, got {spec.dagger_iters}")
+        if int(spec.hyper.get("seen_fan", 0) or 0):
+            raise TrainError("--bc-episodes collects demonstrations without the hazard fan; drop --hp seen_fan "
+                             "for cloning, then fine-tune the clone with it (--init widens its state)")
     return spec, state, ckpt, skipped
 
 
@@ -294,7 +297,8 @@ def train(spec: TrainSpec, resume: bool = False, progress: Optional[Callable[[di
     stage = spec.stages[state.stage_index]
     try:
         vec = make_vec_env(spec, stage, pcfg.n_envs, normalize_reward=bool(getattr(pcfg, "normalize_reward", False)),
-                           gamma=float(getattr(pcfg, "gamma", 0.99)), signals=training_signals(pcfg))
+                           gamma=float(getattr(pcfg, "gamma", 0.99)), signals=training_signals(pcfg),
+                           fan=int(getattr(pcfg, "seen_fan", 0)))
     except BaseException:
         if old_term is not None:
             signal.signal(signal.SIGTERM, old_term)

@@ -26,11 +26,16 @@ def worker_env(stage: str, mode: str, small: bool, overrides: dict[str, Any]):
     return make_env(stage, mode=mode, small=small, overrides=overrides or None)
 
 
-def _labelled(env, signals: Optional[dict[str, Any]] = None):
-    """The env, with the training-only hazard signals when asked (``signals``: the keyword
+def _labelled(env, signals: Optional[dict[str, Any]] = None, fan: int = 0):
+    """The env, with the hazard fan in its state when asked (``fan``: its memory in steps,
+    agents/seen_fan.py), and with the training-only hazard signals when asked (``signals``: the keyword
     arguments of :class:`agents.aux_hazard.HazardLabels`, from :func:`agents.aux_hazard.training_signals`):
     the auxiliary head's labels and the shaping reward from the true map, and the guidance from
     what the env's sensors returned."""
+    if fan:
+        from .seen_fan import SeenFanState
+
+        env = SeenFanState(env, fan)
     if not signals:
         return env
     from .aux_hazard import HazardLabels
@@ -39,7 +44,7 @@ def _labelled(env, signals: Optional[dict[str, Any]] = None):
 
 
 def _env_factory(stage: str, mode: str, small: bool, overrides: dict[str, Any], seed: int,
-                 signals: Optional[dict[str, Any]] = None):
+                 signals: Optional[dict[str, Any]] = None, fan: int = 0):
     def make():
         # A SIGTERM to the whole process group (systemd, a closing terminal) must leave
         # the workers running until the trainer has saved; it then kills them itself.
@@ -47,7 +52,7 @@ def _env_factory(stage: str, mode: str, small: bool, overrides: dict[str, Any], 
             signal.signal(signal.SIGTERM, signal.SIG_IGN)
         except ValueError:
             pass
-        env = _labelled(worker_env(stage, mode, small, overrides), signals)
+        env = _labelled(worker_env(stage, mode, small, overrides), signals, fan)
         env.reset(seed=seed)
         return env
 
@@ -55,24 +60,26 @@ def _env_factory(stage: str, mode: str, small: bool, overrides: dict[str, Any], 
 
 
 def make_vec_env(spec: TrainSpec, stage: str, n_envs: int, normalize_reward: bool = False, gamma: float = 0.99,
-                 signals: Optional[dict[str, Any]] = None):
+                 signals: Optional[dict[str, Any]] = None, fan: int = 0):
     """The training envs: ``n_envs`` workers (subprocesses when > 1), monitored, and with
     ``normalize_reward`` wrapped in VecNormalize on rewards only (the learner sees
     scaled rewards; the callback logs the original ones). ``signals`` (None: none) wraps each
     env in :class:`agents.aux_hazard.HazardLabels` with those keyword arguments: the auxiliary
     head's labels, the shaping reward (the learner sees it; the callback logs the env's reward
-    without it) and the guidance terms' labels (:func:`agents.aux_hazard.training_signals`)."""
+    without it) and the guidance terms' labels (:func:`agents.aux_hazard.training_signals`); ``fan`` > 0
+    appends the hazard fan with that memory to each env's state (agents/seen_fan.py)."""
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor, VecNormalize
 
     ov = {"new_map_every": spec.new_map_every, **spec.overrides}
-    fns = [_env_factory(stage, spec.mode, spec.small, ov, spec.seed + 1000 * i, signals) for i in range(n_envs)]
+    fns = [_env_factory(stage, spec.mode, spec.small, ov, spec.seed + 1000 * i, signals, fan) for i in range(n_envs)]
     if n_envs > 1:
         vec = SubprocVecEnv(fns, start_method="forkserver")
     else:
         # in-process env keeps Ctrl-C for the trainer: don't ignore SIGINT here
         from lunar_demo.curricula import make_env
 
-        vec = DummyVecEnv([lambda: _labelled(make_env(stage, mode=spec.mode, small=spec.small, overrides=ov), signals)])
+        vec = DummyVecEnv([lambda: _labelled(make_env(stage, mode=spec.mode, small=spec.small, overrides=ov), signals,
+                                             fan)])
     vec = VecMonitor(vec)
     vec.seed(spec.seed)
     if normalize_reward:

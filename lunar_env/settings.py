@@ -191,6 +191,9 @@ SETTINGS: tuple[Setting, ...] = (
     S("ppo.mirror_symmetry", float, 0.0, 100.0, None, "-", 0.0,
       "weight of a term pulling the policy on each step's mirror image (depth and lidar flipped, heading error "
       "and turn negated) toward the mirrored policy (training only; 0: off)"),
+    S("ppo.seen_fan", int, 0, 64, 1, "steps", 0,
+      "the policy's state gains a hazard fan: the steepest ground its own camera and lidar returned in the last "
+      "K steps along each of 25 headings 3 m ahead, slopes measured from the returns (beyond the paper; 0: off)"),
     # ---- DQN preset fields (--hp), paper values from Table 4
     S("dqn.network", str, paper="paper", help="features extractor: paper (Figure 5) or light", choices=("paper", "light")),
     S("dqn.heading_gain", float, 0.0, 100.0, None, "-", 1.0, "input gain on the state's heading error"),
