@@ -329,6 +329,14 @@ def point_moments(xyz: np.ndarray, hm: HeightMap) -> tuple[np.ndarray, np.ndarra
     return cells, m
 
 
+def _merged(steps) -> tuple[np.ndarray, np.ndarray]:
+    """Several steps' (cells, moments) as one: each cell once, its moments summed."""
+    cells = np.concatenate([c for c, _ in steps])
+    m = np.concatenate([m for _, m in steps])
+    out, inv = np.unique(cells, return_inverse=True)
+    return out, np.stack([np.bincount(inv, weights=m[:, k], minlength=len(out)) for k in range(9)], axis=1)
+
+
 #: [m²·returns] ridge on the fitted gradient: a direction the returns do not span reads as level
 _RIDGE = 1e-4
 
@@ -450,6 +458,8 @@ class SeenLocalPlannerAgent(LocalPlannerAgent):
             self._moments.append((cells, m))
             if self._keep and len(self._moments) > self._keep:
                 self._moments.popleft()
+            elif not self._keep and len(self._moments) > 32:  # the whole episode: fold the steps into one
+                self._moments = deque([_merged(self._moments)])
         else:
             i, j = u.hm.index_of_xy(xyz[:, 0], xyz[:, 1])
             cells = np.unique(j * u.hm.nx + i)
@@ -480,14 +490,14 @@ class SeenLocalPlannerAgent(LocalPlannerAgent):
     def _window_moments(self, hm: HeightMap, i0: int, i1: int, j0: int, j1: int) -> np.ndarray:
         """(j1 − j0 + 1, i1 − i0 + 1, 9) the remembered returns' moments over a window of cells."""
         h, w = j1 - j0 + 1, i1 - i0 + 1
-        out = np.zeros((h * w, 9))
-        if self._moments:
-            cells = np.concatenate([c for c, _ in self._moments])
-            m = np.concatenate([m for _, m in self._moments])
-            i, j = cells % hm.nx - i0, cells // hm.nx - j0
-            inside = (i >= 0) & (i < w) & (j >= 0) & (j < h)
-            np.add.at(out, j[inside] * w + i[inside], m[inside])
-        return out.reshape(h, w, 9)
+        if not self._moments:
+            return np.zeros((h, w, 9))
+        cells = np.concatenate([c for c, _ in self._moments])
+        m = np.concatenate([m for _, m in self._moments])
+        i, j = cells % hm.nx - i0, cells // hm.nx - j0
+        inside = (i >= 0) & (i < w) & (j >= 0) & (j < h)
+        at, m = j[inside] * w + i[inside], m[inside]
+        return np.stack([np.bincount(at, weights=m[:, k], minlength=h * w) for k in range(9)], axis=1).reshape(h, w, 9)
 
     def decide(self, env: Any, camera: Any = None, depth_m: np.ndarray | None = None) -> LocalDecision:
         """The planner's decision on what it has seen (``camera``, ``depth_m``: see :meth:`_look`)."""

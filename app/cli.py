@@ -446,7 +446,8 @@ def train(
 # ------------------------------------------------------------------------- eval
 _AGENT_HELP = ("a saved agent folder, a shipped agent's name, astar (the paper's A*), astar-safe "
                "(15° limit + slope cost), local (privileged local planner), local-seen (the same, knowing only what its "
-               "camera and lidar returned in the last 4 steps; local-seen:K the last K, local-seen:0 the episode), straight (steers at the goal), "
+               "camera and lidar returned in the last 4 steps; local-seen:K the last K, local-seen:0 the episode; local-seen:Km "
+               "with slopes measured from the returns), straight (steers at the goal), "
                "random, or astar+NAME (A* waypoints for agent NAME; astar-safe+NAME: waypoints from astar-safe)")
 
 

@@ -156,3 +156,17 @@ def test_fan_options_that_cannot_work_are_refused_with_the_fix(tmp_path):
         train(_spec(tmp_path, "big", hyper={"seen_fan": 100}))
     with pytest.raises(ValueError, match="at least 1"):
         FanPerception(0)
+
+
+def test_a_whole_episode_memory_folds_its_returns_without_changing_the_slopes():
+    env = _crater_ahead_env()
+    every = SeenLocalPlannerAgent(memory_steps=0, measured=True)
+    long = SeenLocalPlannerAgent(memory_steps=1000, measured=True)
+    every.reset(env)
+    long.reset(env)
+    for _ in range(40):
+        a, b = every.decide(env), long.decide(env)
+        np.testing.assert_allclose(a.max_slope_deg, b.max_slope_deg, atol=1e-6)
+        env.step(7)
+    assert len(every._moments) <= 33 < len(long._moments)
+    env.close()
