@@ -285,15 +285,15 @@ def _trained_depth(folder: Path, env):
 
 def load_for_env(folder: Path, env, greedy: bool | None = None):
     """A saved policy for ``env``, adapted (:class:`TrainedViewAgent`) when it was trained with
-    pitch and roll in its state or with another depth camera (eval, compare and the lab)."""
-    from .seen_fan import FanPerception
+    pitch and roll in its state, with another depth camera or with the hazard fan (eval, compare and the lab)."""
+    from .aux_hazard import n_labels
     from .store import load_policy, read_agent_info
 
     space = env.observation_space
     info = read_agent_info(folder)
     fan = int(info.get("preset", {}).get("seen_fan", 0) or 0)
     want = info.get("observation_space", {}).get("state", {}).get("shape")
-    n_fan = FanPerception(fan).size if fan else 0
+    n_fan = n_labels() if fan else 0  # the fan has one value per candidate heading of the default planner
     attitude = want is not None and want[0] - n_fan == 6 and space["state"].shape == (4,)
     depth = _trained_depth(folder, env)
     if not attitude and depth is None and not fan:
