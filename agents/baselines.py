@@ -324,9 +324,13 @@ def point_moments(xyz: np.ndarray, hm: HeightMap) -> tuple[np.ndarray, np.ndarra
     dy = xyz[:, 1] - (hm.origin[1] + j * hm.cell)
     z = xyz[:, 2].astype(np.float64)
     cells, inv = np.unique(j * hm.nx + i, return_inverse=True)
-    cols = (np.ones_like(dx), dx, dy, dx * dx, dx * dy, dy * dy, z, dx * z, dy * z)
-    m = np.stack([np.bincount(inv, weights=c, minlength=len(cells)) for c in cols], axis=1)
-    return cells, m
+    cols = np.stack((np.ones_like(dx), dx, dy, dx * dx, dx * dy, dy * dy, z, dx * z, dy * z), axis=1)
+    return cells, _sum_rows(inv, cols, len(cells))
+
+
+def _sum_rows(index: np.ndarray, rows: np.ndarray, n: int) -> np.ndarray:
+    """(n, k): the sum of the ``rows`` (N, k) that ``index`` (N,) sends to each of n slots."""
+    return np.stack([np.bincount(index, weights=rows[:, k], minlength=n) for k in range(rows.shape[1])], axis=1)
 
 
 def _merged(steps) -> tuple[np.ndarray, np.ndarray]:
@@ -334,7 +338,7 @@ def _merged(steps) -> tuple[np.ndarray, np.ndarray]:
     cells = np.concatenate([c for c, _ in steps])
     m = np.concatenate([m for _, m in steps])
     out, inv = np.unique(cells, return_inverse=True)
-    return out, np.stack([np.bincount(inv, weights=m[:, k], minlength=len(out)) for k in range(9)], axis=1)
+    return out, _sum_rows(inv, m, len(out))
 
 
 #: [m²·returns] ridge on the fitted gradient: a direction the returns do not span reads as level
@@ -358,26 +362,31 @@ def fitted_slope(moments: np.ndarray, cell: float) -> np.ndarray:
         cells flattened crater walls (on scene3, ground of 15–20° read 13° on average).
     """
     h, w, _ = moments.shape
+    # Only the cells that hold a return get a slope, so the planes are fitted there alone (each
+    # cell's solve is its own: the same figures as fitting every cell, at a fraction of the cost).
+    held = moments[..., 0] != 0
+    jj, ii = np.nonzero(held)
     pad = np.pad(moments, ((1, 1), (1, 1), (0, 0)))
-    moved = {}
-    for oy in (-1, 0, 1):
-        for ox in (-1, 0, 1):
-            n, sx, sy, sxx, sxy, syy, sz, sxz, syz = np.moveaxis(pad[1 + oy:1 + oy + h, 1 + ox:1 + ox + w], 2, 0)
-            ax, ay = ox * cell, oy * cell
-            moved[oy, ox] = np.stack([n, sx + ax * n, sy + ay * n, sxx + 2 * ax * sx + ax * ax * n,
-                                      sxy + ax * sy + ay * sx + ax * ay * n, syy + 2 * ay * sy + ay * ay * n,
-                                      sz, sxz + ax * sz, syz + ay * sz], axis=2)
-    out = np.zeros((h, w))
-    for oy in (-1, 1):
-        for ox in (-1, 1):
-            n, sx, sy, sxx, sxy, syy, sz, sxz, syz = np.moveaxis(
-                moved[0, 0] + moved[oy, 0] + moved[0, ox] + moved[oy, ox], 2, 0)
-            A = np.stack([np.stack([sxx + _RIDGE, sxy, sx], -1), np.stack([sxy, syy + _RIDGE, sy], -1),
-                          np.stack([sx, sy, np.maximum(n, 1.0)], -1)], -2)
-            rhs = np.stack([sxz, syz, sz], -1)[..., None]
-            a, b = np.moveaxis(np.linalg.solve(A, rhs)[..., 0], -1, 0)[:2]
-            out = np.maximum(out, np.degrees(np.arctan(np.hypot(a, b))))
-    out[moments[..., 0] == 0] = np.nan
+    off = np.array([-1, 0, 1])
+    # (3, 3, K, 9): the neighbour (oy, ox) of each held cell, its moments moved into that cell's frame
+    n, sx, sy, sxx, sxy, syy, sz, sxz, syz = np.moveaxis(
+        pad[1 + jj[None, None, :] + off[:, None, None], 1 + ii[None, None, :] + off[None, :, None]], -1, 0)
+    ax, ay = off[None, :, None] * cell, off[:, None, None] * cell
+    moved = np.stack([n, sx + ax * n, sy + ay * n, sxx + 2 * ax * sx + ax * ax * n,
+                      sxy + ax * sy + ay * sx + ax * ay * n, syy + 2 * ay * sy + ay * ay * n,
+                      sz, sxz + ax * sz, syz + ay * sz], axis=-1)
+    blocks = np.stack([moved[1, 1] + moved[1 + oy, 1] + moved[1, 1 + ox] + moved[1 + oy, 1 + ox]
+                       for oy in (-1, 1) for ox in (-1, 1)])  # (4, K, 9): the 2 × 2 blocks holding each cell
+    n, sx, sy, sxx, sxy, syy, sz, sxz, syz = np.moveaxis(blocks, -1, 0)
+    A = np.stack([np.stack([sxx + _RIDGE, sxy, sx], -1), np.stack([sxy, syy + _RIDGE, sy], -1),
+                  np.stack([sx, sy, np.maximum(n, 1.0)], -1)], -2)
+    rhs = np.stack([sxz, syz, sz], -1)[..., None]
+    a, b = np.moveaxis(np.linalg.solve(A, rhs)[..., 0], -1, 0)[:2]
+    steepest = np.zeros(len(jj))
+    for block in np.degrees(np.arctan(np.hypot(a, b))):
+        steepest = np.maximum(steepest, block)
+    out = np.full((h, w), np.nan)
+    out[held] = steepest
     return out
 
 
@@ -496,8 +505,7 @@ class SeenLocalPlannerAgent(LocalPlannerAgent):
         m = np.concatenate([m for _, m in self._moments])
         i, j = cells % hm.nx - i0, cells // hm.nx - j0
         inside = (i >= 0) & (i < w) & (j >= 0) & (j < h)
-        at, m = j[inside] * w + i[inside], m[inside]
-        return np.stack([np.bincount(at, weights=m[:, k], minlength=h * w) for k in range(9)], axis=1).reshape(h, w, 9)
+        return _sum_rows(j[inside] * w + i[inside], m[inside], h * w).reshape(h, w, 9)
 
     def decide(self, env: Any, camera: Any = None, depth_m: np.ndarray | None = None) -> LocalDecision:
         """The planner's decision on what it has seen (``camera``, ``depth_m``: see :meth:`_look`)."""
