@@ -179,11 +179,11 @@ class AgentCatalog:
         # A newcomer must see the rover succeed: an agent trained on another stage
         # (scene1's agents on scene2's craters) would not, nor one whose shipped
         # evaluation on this stage fell short, so A* drives instead. Among the rest:
-        # an agent made for this stage, then any PPO.
-        def score(label: str) -> tuple[int, int]:
+        # an agent made for this stage, then any PPO, then the best evaluated there.
+        def score(label: str) -> tuple[int, int, float]:
             info = agent_info(self.folder(label))
             stages = info.get("stages") or [info.get("stage")]
-            return (int(stage in stages), int(info.get("algo") == "ppo"))
+            return (int(stage in stages), int(info.get("algo") == "ppo"), eval_success(self.folder(label), stage))
 
         made_here = [k for k in self._cat if k.startswith("shipped: ") and score(k)[0]
                      and eval_success(self.folder(k), stage) >= INITIAL_AGENT_MIN_SUCCESS]

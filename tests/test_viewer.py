@@ -527,8 +527,8 @@ def test_a_foreign_web_page_is_only_a_visitor_of_a_local_lab(session):
 
 
 def test_the_lab_starts_with_an_agent_only_where_its_evaluation_succeeded(tmp_path):
-    # scene1's shipped agents were evaluated at >= 99 % there; scene2's shipped PPO
-    # reached 30-51 %, so a newcomer on scene2 watches A* instead.
+    # A newcomer watches a shipped agent only where its evaluation there reached 90 % (scene1's
+    # at >= 99 %; scene2's best since session 15), else A*; of several, the best evaluated.
     from lunar_demo.app.catalog import ASTAR, INITIAL_AGENT_MIN_SUCCESS, eval_success
 
     s1 = LabSession(stage="scene1", small=True, mode="kinematic", runs_dir=tmp_path / "a")
@@ -541,6 +541,9 @@ def test_the_lab_starts_with_an_agent_only_where_its_evaluation_succeeded(tmp_pa
                          if "scene2" in (json.loads((f / "agent.json").read_text()).get("stages") or [])]
         good = {f"shipped: {f.name}" for f in scene2_agents if eval_success(f, "scene2") >= INITIAL_AGENT_MIN_SUCCESS}
         assert s2.initial_agent in good if good else s2.initial_agent == ASTAR
+        if good:  # the best evaluated there (all of scene2's are PPO)
+            best = max(eval_success(s2.catalog.folder(g), "scene2") for g in good)
+            assert eval_success(s2.catalog.folder(s2.initial_agent), "scene2") == best
     finally:
         for s in (s1, s2):
             s.close()
