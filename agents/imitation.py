@@ -18,7 +18,11 @@ metres ahead: its turns are ones the rover's sensors can explain, where A*'s fol
 global plan they cannot see; or that planner limited to the cells its own depth frames
 and lidar returned in the last ``depth.stack`` steps (``--bc-expert local-seen``): it
 knows no more than the policy's observation holds, so every label is one the policy
-could in principle reproduce. With ``--dagger-iters N`` (DAgger, Ross et al. 2011)
+could in principle reproduce. With the hazard fan in the policy's state (``--hp seen_fan=K``,
+agents/seen_fan.py) the demonstrations carry it too, and ``--bc-expert local-seen-fan`` is
+the planner that fan is read from (slopes fitted to the returns of the last K steps): each
+label is then a function of the fan and the heading error, both inputs of the policy.
+With ``--dagger-iters N`` (DAgger, Ross et al. 2011)
 each further round drives the policy cloned so far (the expert with probability
 β = 0.5^round), the expert labels every state the policy reached, and the policy is
 retrained on everything collected: the states a clone drifts into are the ones it
@@ -52,7 +56,7 @@ class CloneConfig:
 
     episodes: int = 0  # A* demonstration episodes (0 = no cloning)
     noise: float = 0.2  # [-] DART: chance a random action is driven instead of the expert's
-    expert: str = "astar"  # who labels: "astar" (whole map), "local" (true slope a few metres ahead), "local-seen" (what its sensors returned)
+    expert: str = "astar"  # who labels: "astar" (whole map), "local" (true slope a few metres ahead), "local-seen" (what its sensors returned), "local-seen-fan" (the slopes fitted to the fan's returns)
     dagger_iters: int = 0  # further rounds that drive the clone and aggregate the expert's labels (DAgger)
     episodes_per_map: int = 5  # demonstrations per procedural map
     epochs: int = 4  # passes over the demonstrations
@@ -60,6 +64,7 @@ class CloneConfig:
     lr: float = 3e-4
     value_coef: float = 0.5  # weight of the critic's return regression
     gamma: float = 0.99  # discount of the returns the critic regresses on
+    fan: int = 0  # [steps] the hazard fan's memory in the policy's state (``--hp seen_fan``; 0: none)
 
 
 class CloneError(ValueError):
@@ -75,6 +80,9 @@ def _check(cfg: CloneConfig) -> None:
         raise CloneError(f"unknown --bc-expert {cfg.expert!r}; valid experts are: {', '.join(EXPERTS)}")
     if cfg.dagger_iters < 0:
         raise CloneError(f"--dagger-iters must be ≥ 0, got {cfg.dagger_iters}")
+    if cfg.expert == "local-seen-fan" and cfg.fan < 1:
+        raise CloneError("--bc-expert local-seen-fan decides on the hazard fan's measured slopes, so the policy must "
+                         "see that fan: add --hp seen_fan=K (16 as the fan agents)")
     if cfg.epochs < 1 or cfg.batch_size < 1 or not cfg.lr > 0:
         raise CloneError(f"cloning needs epochs ≥ 1, batch_size ≥ 1 and lr > 0, got {asdict(cfg)}")
 
@@ -97,9 +105,20 @@ def _seen_expert():
     return SeenLocalPlannerAgent()
 
 
-#: Expert name → factory of an :class:`agents.agent.Agent`; one that may fail to plan
-#: says why in ``plan_error`` (the local planner never fails).
-EXPERTS: dict[str, Callable[[], Any]] = {"astar": _astar_expert, "local": _local_expert, "local-seen": _seen_expert}
+def _seen_fan_expert(fan: int):
+    from .seen_fan import FanPerception
+
+    # the planner the policy's hazard fan is read from (agents/seen_fan.py): its decision is
+    # a function of the fan and the heading, both in the policy's state
+    return FanPerception(fan)._seen
+
+
+#: Expert name → factory of an :class:`agents.agent.Agent` (given the fan's memory, 0 without
+#: one); one that may fail to plan says why in ``plan_error`` (the local planners never fail).
+EXPERTS: dict[str, Callable[[int], Any]] = {
+    "astar": lambda fan: _astar_expert(), "local": lambda fan: _local_expert(),
+    "local-seen": lambda fan: _seen_expert(), "local-seen-fan": _seen_fan_expert,
+}
 
 
 def collect_demonstrations(env, cfg: CloneConfig, seed: int, first: int = 0, count: Optional[int] = None,
@@ -119,7 +138,7 @@ def collect_demonstrations(env, cfg: CloneConfig, seed: int, first: int = 0, cou
     """
     _check(cfg)
     count = cfg.episodes - first if count is None else count
-    expert = EXPERTS[cfg.expert]()
+    expert = EXPERTS[cfg.expert](cfg.fan)
     n_actions = int(env.action_space.n)
     keys = list(env.observation_space.spaces)
     buf: dict[str, list[np.ndarray]] = {k: [] for k in keys}
@@ -263,6 +282,10 @@ def _collect_shard(stage: str, mode: str, small: bool, overrides: dict[str, Any]
     ``learner_dir``: a saved policy that drives (sampled) when the expert does not (DAgger).
     """
     env = worker_env(stage, mode, small, overrides)
+    if cfg.fan:  # the policy's state ends with the hazard fan, built as in training (agents/vec_env.py)
+        from .seen_fan import SeenFanState
+
+        env = SeenFanState(env, cfg.fan)
     try:
         learner = None
         if learner_dir:
@@ -288,7 +311,7 @@ def clone_expert(model, spec: "TrainSpec", pcfg, workers: int = 1, out: Optional
     from .store import save_policy
 
     cfg = CloneConfig(episodes=spec.bc_episodes, noise=spec.bc_noise, epochs=spec.bc_epochs, gamma=pcfg.gamma,
-                      expert=spec.bc_expert, dagger_iters=spec.dagger_iters)
+                      expert=spec.bc_expert, dagger_iters=spec.dagger_iters, fan=int(getattr(pcfg, "seen_fan", 0) or 0))
     stage = spec.stages[0]
     t0 = time.perf_counter()
     workers = max(1, min(int(workers), cfg.episodes))

@@ -273,9 +273,9 @@ def check_run(spec: TrainSpec, resume: bool = False) -> tuple[TrainSpec, TrainSt
             raise TrainError(f"unknown --bc-expert {spec.bc_expert!r}; valid experts are: {', '.join(EXPERTS)}")
         if spec.dagger_iters < 0:
             raise TrainError(f"--dagger-iters must be ≥ 0, got {spec.dagger_iters}")
-        if int(spec.hyper.get("seen_fan", 0) or 0):
-            raise TrainError("--bc-episodes collects demonstrations without the hazard fan; drop --hp seen_fan "
-                             "for cloning, then fine-tune the clone with it (--init widens its state)")
+        if spec.bc_expert == "local-seen-fan" and not int(spec.hyper.get("seen_fan", 0) or 0):
+            raise TrainError("--bc-expert local-seen-fan decides on the hazard fan's measured slopes, so the policy "
+                             "must see that fan: add --hp seen_fan=K (16 as the fan agents)")
     return spec, state, ckpt, skipped
 
 

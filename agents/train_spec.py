@@ -40,7 +40,7 @@ class TrainSpec:
     bc_episodes: int = 0  # PPO: clone the expert from this many demonstrations on the first stage before RL (0 = off)
     bc_noise: float = 0.2  # DART noise of the demonstrations (agents/imitation.py)
     bc_epochs: int = 4  # passes over the demonstrations
-    bc_expert: str = "astar"  # who demonstrates: astar, local or local-seen (agents/imitation.py EXPERTS)
+    bc_expert: str = "astar"  # who demonstrates: astar, local, local-seen or local-seen-fan (agents/imitation.py EXPERTS)
     dagger_iters: int = 0  # DAgger rounds after the first demonstrations (0 = plain cloning)
     command: str = ""
     device: str = "auto"

@@ -150,8 +150,8 @@ def test_a_fan_policy_seeded_by_a_paper_state_parent_acts_alike_and_drives_a_pla
 def test_fan_options_that_cannot_work_are_refused_with_the_fix(tmp_path):
     with pytest.raises(ConfigError, match="mirror_symmetry"):
         train(_spec(tmp_path, "m", hyper={"seen_fan": 4, "mirror_symmetry": 1.0}))
-    with pytest.raises(TrainError, match="drop --hp seen_fan"):
-        train(_spec(tmp_path, "bc", timesteps=0, bc_episodes=2, hyper={"seen_fan": 4}))
+    with pytest.raises(TrainError, match="add --hp seen_fan"):
+        train(_spec(tmp_path, "bc", timesteps=0, bc_episodes=2, bc_expert="local-seen-fan"))
     with pytest.raises(ConfigError, match="seen_fan"):
         train(_spec(tmp_path, "big", hyper={"seen_fan": 100}))
     with pytest.raises(ValueError, match="at least 1"):
@@ -170,3 +170,46 @@ def test_a_whole_episode_memory_folds_its_returns_without_changing_the_slopes():
         env.step(7)
     assert len(every._moments) <= 33 < len(long._moments)
     env.close()
+
+
+def test_demonstrations_carry_the_fan_and_the_fan_expert_labels_what_the_planner_on_that_fan_drives():
+    """``--bc-expert local-seen-fan`` with ``--hp seen_fan=K``: the demonstrations' states end with the fan
+    the env's returns give, and each label is the measured planner's own decision on them."""
+    from lunar_demo.agents.imitation import DEMO_MAP_SEED_BASE, CloneConfig, _collect_shard
+
+    from .test_imitation import _drive
+
+    cfg = CloneConfig(episodes=2, noise=0.0, expert="local-seen-fan", episodes_per_map=1, fan=4)
+    d = _collect_shard("hazards", "kinematic", True, {}, cfg, 3, 0, 2)
+    assert d["obs"]["state"].shape[1] == 4 + 25 and d["episodes"] == 2
+    env = SeenFanState(stage_env("hazards", small=True, mode="kinematic"), 4)
+    try:
+        acts, states, done = [], [], 0
+        for k in range(2):
+            obs, _ = env.reset(seed=3 + k, options={"map_seed": DEMO_MAP_SEED_BASE + 3 + k})
+            states.append(obs["state"])
+            a, ok = _drive(env, SeenLocalPlannerAgent(memory_steps=4, measured=True), 3 + k, DEMO_MAP_SEED_BASE + 3 + k)
+            acts += a
+            done += ok
+        assert d["actions"].tolist() == acts and d["successes"] == done
+        np.testing.assert_array_equal(d["obs"]["state"][0], states[0])  # the fan as the wrapper builds it
+        assert d["obs"]["state"][:, 4:].max() > 0.0  # the hazards course's craters show in the fan
+    finally:
+        env.close()
+
+
+def test_cloning_the_fan_expert_into_a_fan_policy_with_a_dagger_round(tmp_path):
+    from lunar_demo.agents.store import load_policy
+
+    s = train(_spec(tmp_path, "bc", stages=["hazards"], timesteps=0, bc_episodes=2, bc_epochs=1,
+                    bc_expert="local-seen-fan", dagger_iters=1, hyper={"seen_fan": 4}))
+    bc = s["behaviour_cloning"]
+    assert bc["config"]["expert"] == "local-seen-fan" and bc["config"]["fan"] == 4
+    assert [r["beta"] for r in bc["rounds"]] == [1.0, 0.5] and bc["samples"] > 0
+    env = SeenFanState(stage_env("hazards", small=True), 4)
+    try:
+        obs, _ = env.reset(seed=0)
+        pol = load_policy(tmp_path / "bc", env.observation_space, env.action_space)
+        assert 0 <= pol.act(obs) < env.action_space.n  # the clone acts on the fan-widened state
+    finally:
+        env.close()
