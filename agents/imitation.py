@@ -110,7 +110,7 @@ def _seen_fan_expert(fan: int):
 
     # the planner the policy's hazard fan is read from (agents/seen_fan.py): its decision is
     # a function of the fan and the heading, both in the policy's state
-    return FanPerception(fan)._seen
+    return FanPerception(fan).planner
 
 
 #: Expert name → factory of an :class:`agents.agent.Agent` (given the fan's memory, 0 without

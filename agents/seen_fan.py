@@ -52,7 +52,8 @@ class FanPerception:
             raise ValueError(f"the hazard fan needs a memory of at least 1 step, got {memory}")
         self.memory = int(memory)
         self.cfg = LocalPlannerConfig()
-        self._seen = SeenLocalPlannerAgent(self.cfg, memory_steps=self.memory, measured=True)
+        #: the measured planner the fan is read from (also the cloning expert ``local-seen-fan``)
+        self.planner = SeenLocalPlannerAgent(self.cfg, memory_steps=self.memory, measured=True)
 
     @property
     def size(self) -> int:
@@ -61,14 +62,14 @@ class FanPerception:
         return n_labels(self.cfg)
 
     def reset(self, env: Any) -> None:
-        self._seen.reset(env)
+        self.planner.reset(env)
 
     def fan(self, env: Any, camera: Any = None, depth_m: Optional[np.ndarray] = None) -> np.ndarray:
         """(25,) float32, left to right as the planner's offsets run (−60° … +60°).
 
         ``camera``, ``depth_m``: an agent's own depth camera and its frame, in place of the env's.
         """
-        d = self._seen.decide(env, camera, depth_m)
+        d = self.planner.decide(env, camera, depth_m)
         return np.clip(np.nan_to_num(d.max_slope_deg / self.cfg.max_slope_deg, posinf=FAN_MAX), 0.0,
                        FAN_MAX).astype(np.float32)
 

@@ -385,7 +385,7 @@ def train(
     bc_episodes: int = typer.Option(0, min=0, help="PPO: first clone the --bc-expert from this many demonstrations (per DAgger round) on the first stage (0 = off; beyond the paper)."),
     bc_noise: float = typer.Option(0.2, min=0.0, max=0.99, help="Chance a demonstration step drives a random action (DART), so the data shows recoveries."),
     bc_epochs: int = typer.Option(4, min=1, help="Passes over the demonstrations."),
-    bc_expert: str = typer.Option("astar", help="Who demonstrates: astar (whole map), local (true slope a few metres ahead) local-seen (that planner knowing only what the rover's depth frames and lidar returned in the last depth.stack steps) or local-seen-fan (that planner on the slopes fitted to the returns of the hazard fan's memory; needs --hp seen_fan=K)."),
+    bc_expert: str = typer.Option("astar", help="Who demonstrates: astar (whole map), local (true slope a few metres ahead), local-seen (that planner knowing only what the rover's depth frames and lidar returned in the last depth.stack steps) or local-seen-fan (that planner on the slopes fitted to the returns of the hazard fan's memory; needs --hp seen_fan=K)."),
     dagger_iters: int = typer.Option(0, min=0, help="DAgger rounds after the first demonstrations: the clone drives, the expert labels."),
     max_buffer_gb: float = typer.Option(4.0, min=0.01, help="Refuse a DQN replay buffer or demonstrations larger than this [GB]."),
     torch_threads: int = typer.Option(1, min=1, help="Learner's torch threads (1 is fastest on a busy 2-core machine)."),
