@@ -185,9 +185,10 @@ class AgentCatalog:
             stages = info.get("stages") or [info.get("stage")]
             return (int(stage in stages), int(info.get("algo") == "ppo"), eval_success(self.folder(label), stage))
 
-        made_here = [k for k in self._cat if k.startswith("shipped: ") and score(k)[0]
-                     and eval_success(self.folder(k), stage) >= INITIAL_AGENT_MIN_SUCCESS]
-        return max(made_here, key=score) if made_here else ASTAR
+        scores = {k: score(k) for k in self._cat if k.startswith("shipped: ")}
+        made_here = [k for k, (here, _, success) in scores.items()
+                     if here and success >= INITIAL_AGENT_MIN_SUCCESS]
+        return max(made_here, key=scores.__getitem__) if made_here else ASTAR
 
     def pick_policy(self, algo: str, current: str, stage: Optional[str] = None) -> tuple[Optional[str], Optional[Path]]:
         """The agent of this algorithm to compare: the one driving, else a shipped one (made
