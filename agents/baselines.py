@@ -133,6 +133,8 @@ class LocalDecision(NamedTuple):
     corridor_max_deg: float  # max slope along the chosen candidate
     offsets_rad: np.ndarray  # (K,) the candidate headings relative to the rover's
     max_slope_deg: np.ndarray  # (K,) each candidate's corridor max slope (inf off the map)
+    score: np.ndarray  # (K,) each candidate's |heading − goal bearing| + turn_weight · |turn| [rad]
+    blocked_near: bool  # the corridor straight ahead is steeper than max_slope_deg within slow_near_m
 
 
 # Corridor slope per (map, half-width): the map's slope dilated by a disc of the
@@ -270,7 +272,34 @@ def local_decision(env: Any, cfg: LocalPlannerConfig = LocalPlannerConfig(),
         corridor_max_deg=float(worst[k]),
         offsets_rad=offs,
         max_slope_deg=worst,
+        score=score,
+        blocked_near=bool(near),
     )
+
+
+def action_distribution(d: LocalDecision, cfg: LocalPlannerConfig, temperature_rad: float) -> np.ndarray:
+    """(len(ACTIONS),) a soft form of the planner's choice, for cloning with soft labels.
+
+    Each candidate heading not steeper than ``cfg.max_slope_deg`` weighs
+    ``exp(−(score − best score) / temperature_rad)`` and lends it to the action that
+    steers toward it (:func:`steer_action`, at the speed :func:`local_decision` would
+    drive it). Neighbouring candidates 5° apart differ little in score but may map to
+    different actions, so a hard label between them is near-arbitrary; this spreads it
+    over both. With no feasible candidate, or ``temperature_rad`` 0, it is the decision's
+    action alone.
+    """
+    if not temperature_rad >= 0:
+        raise ValueError(f"the soft labels' temperature must be ≥ 0 rad, got {temperature_rad}")
+    out = np.zeros(len(ACTIONS), np.float64)
+    ok = d.max_slope_deg <= cfg.max_slope_deg
+    if not ok.any() or temperature_rad == 0:
+        out[d.action] = 1.0
+        return out
+    w = np.where(ok, np.exp(-(d.score - d.score[ok].min()) / temperature_rad), 0.0)
+    for k in np.flatnonzero(w > 1e-6 * w.max()):
+        off = float(d.offsets_rad[k])
+        out[steer_action(off, slow=abs(off) > cfg.hard_turn_rad or d.blocked_near)] += w[k]
+    return out / out.sum()
 
 
 def local_action(env: Any, cfg: LocalPlannerConfig = LocalPlannerConfig()) -> int:

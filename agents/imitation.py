@@ -22,6 +22,12 @@ could in principle reproduce. With the hazard fan in the policy's state (``--hp 
 agents/seen_fan.py) the demonstrations carry it too, and ``--bc-expert local-seen-fan`` is
 the planner that fan is read from (slopes fitted to the returns of the last K steps): each
 label is then a function of the fan and the heading error, both inputs of the policy.
+With ``--bc-soft T`` a local expert's label is soft: every candidate heading
+clear of hazards lends the action that steers toward it the weight exp(−Δscore / T),
+Δscore its goal-ward score's gap to the best (agents/baselines.py
+``action_distribution``), and the policy learns that distribution; candidates 5°
+apart score nearly alike yet may map to different actions, so hard labels between
+them are near-arbitrary.
 With ``--dagger-iters N`` (DAgger, Ross et al. 2011)
 each further round drives the policy cloned so far (the expert with probability
 β = 0.5^round), the expert labels every state the policy reached, and the policy is
@@ -65,6 +71,7 @@ class CloneConfig:
     value_coef: float = 0.5  # weight of the critic's return regression
     gamma: float = 0.99  # discount of the returns the critic regresses on
     fan: int = 0  # [steps] the hazard fan's memory in the policy's state (``--hp seen_fan``; 0: none)
+    soft: float = 0.0  # [rad] temperature of soft labels from a local planner's heading scores (0: its action alone)
 
 
 class CloneError(ValueError):
@@ -83,6 +90,11 @@ def _check(cfg: CloneConfig) -> None:
     if cfg.expert == "local-seen-fan" and cfg.fan < 1:
         raise CloneError("--bc-expert local-seen-fan decides on the hazard fan's measured slopes, so the policy must "
                          "see that fan: add --hp seen_fan=K (16 as the fan agents)")
+    if not cfg.soft >= 0:
+        raise CloneError(f"--bc-soft must be ≥ 0 rad, got {cfg.soft}")
+    if cfg.soft > 0 and cfg.expert == "astar":
+        raise CloneError("--bc-soft spreads a local planner's label over its near-best headings; A* has no heading "
+                         "scores: use --bc-expert local, local-seen or local-seen-fan, or drop --bc-soft")
     if cfg.epochs < 1 or cfg.batch_size < 1 or not cfg.lr > 0:
         raise CloneError(f"cloning needs epochs ≥ 1, batch_size ≥ 1 and lr > 0, got {asdict(cfg)}")
 
@@ -134,7 +146,9 @@ def collect_demonstrations(env, cfg: CloneConfig, seed: int, first: int = 0, cou
 
     Returns a dict with ``obs`` (dict of stacked arrays), ``actions`` (the expert's
     labels), ``returns`` (discounted return from each step), and the counts
-    ``episodes`` (kept), ``successes`` and ``dropped`` (A* found no path).
+    ``episodes`` (kept), ``successes`` and ``dropped`` (A* found no path); with
+    ``cfg.soft`` also ``probs`` (N, n_actions): the soft labels
+    (:func:`agents.baselines.action_distribution`).
     """
     _check(cfg)
     count = cfg.episodes - first if count is None else count
@@ -144,6 +158,7 @@ def collect_demonstrations(env, cfg: CloneConfig, seed: int, first: int = 0, cou
     buf: dict[str, list[np.ndarray]] = {k: [] for k in keys}
     actions: list[np.ndarray] = []
     returns: list[np.ndarray] = []
+    probs: list[np.ndarray] = []
     successes = dropped = kept = 0
     procedural = getattr(env, "_fixed_map", None) is None
     for k in range(first, first + count):
@@ -159,8 +174,16 @@ def collect_demonstrations(env, cfg: CloneConfig, seed: int, first: int = 0, cou
         ep_obs: dict[str, list[np.ndarray]] = {key: [] for key in keys}
         ep_act: list[int] = []
         ep_rew: list[float] = []
+        ep_p: list[np.ndarray] = []
         while True:
-            label = int(expert.act(obs, env))
+            if cfg.soft:
+                from .baselines import action_distribution
+
+                d = expert.decide(env)
+                label = int(d.action)
+                ep_p.append(action_distribution(d, expert.cfg, cfg.soft).astype(np.float32))
+            else:
+                label = int(expert.act(obs, env))
             for key in keys:
                 ep_obs[key].append(obs[key])
             ep_act.append(label)
@@ -181,10 +204,14 @@ def collect_demonstrations(env, cfg: CloneConfig, seed: int, first: int = 0, cou
             buf[key].append(np.stack(ep_obs[key]))
         actions.append(np.asarray(ep_act, np.int64))
         returns.append(ret)
+        if cfg.soft:
+            probs.append(np.stack(ep_p))
         kept += 1
         successes += bool(info.get("is_success"))
     space = env.observation_space.spaces
+    soft = {"probs": np.concatenate(probs) if probs else np.zeros((0, n_actions), np.float32)} if cfg.soft else {}
     return {
+        **soft,
         "obs": {key: (np.concatenate(v) if v else np.zeros((0, *space[key].shape), space[key].dtype))
                 for key, v in buf.items()},
         "actions": np.concatenate(actions) if actions else np.zeros(0, np.int64),
@@ -204,6 +231,8 @@ def merge_demonstrations(parts: list[dict[str, Any]]) -> dict[str, Any]:
         "actions": np.concatenate([p["actions"] for p in parts]),
         "returns": np.concatenate([p["returns"] for p in parts]),
     }
+    if all("probs" in p for p in parts):
+        merged["probs"] = np.concatenate([p["probs"] for p in parts])
     for key in ("episodes", "successes", "dropped"):
         merged[key] = int(sum(p[key] for p in parts))
     if not len(merged["actions"]):
@@ -220,14 +249,16 @@ def clone_policy(policy, demos: dict[str, Any], cfg: CloneConfig, seed: int,
                  progress: Optional[Callable[[int, dict[str, float]], None]] = None) -> dict[str, Any]:
     """Train an SB3 actor-critic ``policy`` on the demonstrations; returns per-epoch stats.
 
-    The loss is cross-entropy on the expert's action plus ``value_coef`` times the
-    squared error of the critic against the discounted return. Accuracy is the share of
-    steps where the policy's most likely action is the expert's.
+    The loss is cross-entropy on the expert's action (on its soft labels where the
+    demonstrations hold ``probs``) plus ``value_coef`` times the squared error of the
+    critic against the discounted return. Accuracy is the share of steps where the
+    policy's most likely action is the expert's.
     """
     import torch as th
 
     _check(cfg)
     obs, actions, returns = demos["obs"], demos["actions"], demos["returns"]
+    probs = demos.get("probs")
     n = len(actions)
     gen = np.random.default_rng(seed)
     opt = th.optim.Adam(policy.parameters(), lr=cfg.lr)
@@ -251,7 +282,8 @@ def clone_policy(policy, demos: dict[str, Any], cfg: CloneConfig, seed: int,
                 latent_vf = policy.mlp_extractor.forward_critic(features[1])
             logits = policy.action_net(latent_pi)
             values = policy.value_net(latent_vf)
-            ce = th.nn.functional.cross_entropy(logits, act)
+            target = act if probs is None else th.as_tensor(probs[idx], device=device)
+            ce = th.nn.functional.cross_entropy(logits, target)
             v_loss = th.nn.functional.mse_loss(values.flatten(), ret)
             loss = ce + cfg.value_coef * v_loss
             opt.zero_grad()
@@ -311,7 +343,8 @@ def clone_expert(model, spec: "TrainSpec", pcfg, workers: int = 1, out: Optional
     from .store import save_policy
 
     cfg = CloneConfig(episodes=spec.bc_episodes, noise=spec.bc_noise, epochs=spec.bc_epochs, gamma=pcfg.gamma,
-                      expert=spec.bc_expert, dagger_iters=spec.dagger_iters, fan=int(getattr(pcfg, "seen_fan", 0) or 0))
+                      expert=spec.bc_expert, dagger_iters=spec.dagger_iters, fan=int(getattr(pcfg, "seen_fan", 0) or 0),
+                      soft=spec.bc_soft)
     stage = spec.stages[0]
     t0 = time.perf_counter()
     workers = max(1, min(int(workers), cfg.episodes))

@@ -42,6 +42,7 @@ class TrainSpec:
     bc_epochs: int = 4  # passes over the demonstrations
     bc_expert: str = "astar"  # who demonstrates: astar, local, local-seen or local-seen-fan (agents/imitation.py EXPERTS)
     dagger_iters: int = 0  # DAgger rounds after the first demonstrations (0 = plain cloning)
+    bc_soft: float = 0.0  # [rad] soft labels from a local expert's heading scores at this temperature (0 = hard labels)
     command: str = ""
     device: str = "auto"
     torch_threads: int = 1  # intra-op threads of the learner; more only pays on idle cores

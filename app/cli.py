@@ -387,6 +387,7 @@ def train(
     bc_epochs: int = typer.Option(4, min=1, help="Passes over the demonstrations."),
     bc_expert: str = typer.Option("astar", help="Who demonstrates: astar (whole map), local (true slope a few metres ahead), local-seen (that planner knowing only what the rover's depth frames and lidar returned in the last depth.stack steps) or local-seen-fan (that planner on the slopes fitted to the returns of the hazard fan's memory; needs --hp seen_fan=K)."),
     dagger_iters: int = typer.Option(0, min=0, help="DAgger rounds after the first demonstrations: the clone drives, the expert labels."),
+    bc_soft: float = typer.Option(0.0, min=0.0, help="Soft labels [rad]: a local expert's label spread over its near-best headings, weight exp(-score gap / this) (0 = its action alone; 0.1 spreads over neighbours 5 deg apart)."),
     max_buffer_gb: float = typer.Option(4.0, min=0.01, help="Refuse a DQN replay buffer or demonstrations larger than this [GB]."),
     torch_threads: int = typer.Option(1, min=1, help="Learner's torch threads (1 is fastest on a busy 2-core machine)."),
     set_: list[str] = typer.Option([], "--set", help="Env setting for every stage, e.g. --set depth.enabled=false (repeatable)."),
@@ -415,7 +416,8 @@ def train(
             + "".join(f" --hp {h}" for h in hp)
             + (f" --init {init}" if init else "")
             + (f" --bc-episodes {bc_episodes} --bc-noise {bc_noise} --bc-epochs {bc_epochs} --bc-expert {bc_expert}"
-               + (f" --dagger-iters {dagger_iters}" if dagger_iters else "") if bc_episodes else "")
+               + (f" --dagger-iters {dagger_iters}" if dagger_iters else "")
+               + (f" --bc-soft {bc_soft:g}" if bc_soft else "") if bc_episodes else "")
             + (f" --max-buffer-gb {max_buffer_gb}" if max_buffer_gb != 4.0 else "")
         )
         spec = TrainSpec(
@@ -425,7 +427,7 @@ def train(
             command=command,
             overrides=parse_settings(set_), init=str(init) if init else "", torch_threads=torch_threads,
             hyper=parse_hyper(algo, preset, hp), bc_episodes=bc_episodes, bc_noise=bc_noise, bc_epochs=bc_epochs,
-            bc_expert=bc_expert, dagger_iters=dagger_iters,
+            bc_expert=bc_expert, dagger_iters=dagger_iters, bc_soft=bc_soft,
             max_buffer_gb=max_buffer_gb,
         )
     from lunar_demo.agents.train import check_run

@@ -264,3 +264,62 @@ def test_an_unknown_expert_is_refused_before_anything_is_written(tmp_path):
                        capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert p.returncode == 2 and "astar, local, local-seen" in p.stderr and "Traceback" not in p.stderr, p.stderr
     assert not (tmp_path / "x").exists()
+
+
+def test_soft_labels_spread_over_the_clear_headings_and_never_onto_a_blocked_one():
+    """``action_distribution`` (``--bc-soft``): weight exp(−Δscore/T) per clear heading, summed per action."""
+    from lunar_demo.agents.baselines import LocalDecision, LocalPlannerConfig, action_distribution, steer_action
+
+    cfg = LocalPlannerConfig()
+    offs = np.radians([-10.0, -5.0, 0.0, 5.0, 10.0])
+    goal = np.radians(1.0)  # the goal a little to the left
+    score = np.abs(goal - offs) + cfg.turn_weight * np.abs(offs)
+    straight = steer_action(0.0)
+    d = LocalDecision(action=steer_action(offs[3]), heading_err_rad=float(offs[3]), goal_err_rad=float(goal),
+                      feasible=True, corridor_max_deg=5.0, offsets_rad=offs,
+                      max_slope_deg=np.array([5.0, 5.0, 30.0, 5.0, 5.0]), score=score, blocked_near=False)
+    p = action_distribution(d, cfg, 0.1)
+    assert p.shape == (len(ACTIONS),) and abs(p.sum() - 1.0) < 1e-9
+    assert p[straight] == 0.0  # the only straight heading is blocked
+    left, right = steer_action(offs[3]), steer_action(offs[1])
+    assert p[left] > p[right] > 0.0 and p.argmax() == d.action  # goal-ward side first, the other side kept
+    assert np.array_equal(action_distribution(d, cfg, 0.0), np.eye(len(ACTIONS))[d.action])
+    boxed = d._replace(max_slope_deg=np.full(5, 30.0), feasible=False)
+    assert np.array_equal(action_distribution(boxed, cfg, 0.1), np.eye(len(ACTIONS))[d.action])
+    with pytest.raises(ValueError, match="≥ 0"):
+        action_distribution(d, cfg, -1.0)
+
+
+def test_soft_demonstrations_hold_the_hard_labels_and_spread_them_only_with_temperature(env):
+    hard = collect_demonstrations(env, CloneConfig(episodes=2, noise=0.2, expert="local"), seed=4)
+    cold = collect_demonstrations(env, CloneConfig(episodes=2, noise=0.2, expert="local", soft=1e-4), seed=4)
+    warm = collect_demonstrations(env, CloneConfig(episodes=2, noise=0.2, expert="local", soft=0.1), seed=4)
+    assert "probs" not in hard
+    _same(hard, cold)  # the same drive and labels; soft labels change only what the policy fits
+    _same(hard, warm)
+    n = len(hard["actions"])
+    assert cold["probs"].shape == warm["probs"].shape == (n, len(ACTIONS))
+    np.testing.assert_allclose(warm["probs"].sum(axis=1), 1.0, atol=1e-5)
+    np.testing.assert_array_equal(cold["probs"].argmax(axis=1), hard["actions"])
+    # a near-zero temperature is the hard label, but for headings that score alike within it
+    assert (cold["probs"].max(axis=1) > 0.999).mean() > 0.9
+    assert (warm["probs"][np.arange(n), hard["actions"]] > 0).all()  # the expert's own choice keeps weight
+    assert (warm["probs"].max(axis=1) < 0.9).mean() > 0.2  # neighbouring headings share many labels
+    merged = merge_demonstrations([warm, warm])
+    assert merged["probs"].shape == (2 * n, len(ACTIONS))
+
+
+def test_cloning_fits_soft_labels_and_the_cli_records_them(tmp_path):
+    out = tmp_path / "soft"
+    r = runner.invoke(app, ["train", "--stages", "scene1", "--timesteps", "0", "--small", "--n-envs", "1",
+                            "--out", str(out), "--bc-episodes", "2", "--bc-epochs", "2", "--bc-expert", "local",
+                            "--bc-soft", "0.1", "--hp", "heading_gain=10"])
+    assert r.exit_code == 0, r.output
+    bc = json.loads((out / "bc.json").read_text())
+    assert bc["config"]["soft"] == 0.1 and bc["samples"] > 0
+    # soft targets: the cross-entropy cannot fall below the labels' own entropy, which is above 0
+    assert bc["epochs"][-1]["ce"] > 0.05
+    assert "--bc-expert local --bc-soft 0.1" in read_agent_info(out)["command"]
+    r = runner.invoke(app, ["train", "--stages", "scene1", "--timesteps", "0", "--small", "--out", str(tmp_path / "a"),
+                            "--bc-episodes", "2", "--bc-soft", "0.1"])
+    assert r.exit_code != 0 and "--bc-expert local" in str(r.exception) and not (tmp_path / "a").exists()
