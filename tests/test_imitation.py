@@ -323,3 +323,11 @@ def test_cloning_fits_soft_labels_and_the_cli_records_them(tmp_path):
     r = runner.invoke(app, ["train", "--stages", "scene1", "--timesteps", "0", "--small", "--out", str(tmp_path / "a"),
                             "--bc-episodes", "2", "--bc-soft", "0.1"])
     assert r.exit_code != 0 and "--bc-expert local" in str(r.exception) and not (tmp_path / "a").exists()
+
+
+def test_the_train_help_shows_its_units_in_brackets():
+    """Rich reads "[steps]" as a markup tag and drops it unless escaped (app/cli.py help texts)."""
+    r = runner.invoke(app, ["train", "--help"], terminal_width=200)
+    assert r.exit_code == 0, r.output
+    for unit in ("[steps]", "[s]", "[rad]", "[GB]"):
+        assert unit in r.output, unit
