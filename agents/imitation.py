@@ -150,6 +150,8 @@ def collect_demonstrations(env, cfg: CloneConfig, seed: int, first: int = 0, cou
     ``cfg.soft`` also ``probs`` (N, n_actions): the soft labels
     (:func:`agents.baselines.action_distribution`).
     """
+    from .baselines import action_distribution
+
     _check(cfg)
     count = cfg.episodes - first if count is None else count
     expert = EXPERTS[cfg.expert](cfg.fan)
@@ -177,8 +179,6 @@ def collect_demonstrations(env, cfg: CloneConfig, seed: int, first: int = 0, cou
         ep_p: list[np.ndarray] = []
         while True:
             if cfg.soft:
-                from .baselines import action_distribution
-
                 d = expert.decide(env)
                 label = int(d.action)
                 ep_p.append(action_distribution(d, expert.cfg, cfg.soft).astype(np.float32))
