@@ -242,7 +242,6 @@ class ClientControls:
         self.remote = remote  # the browser's address: wrong tokens back off per address
         self.gui = _Recorder(client.gui)
         self._refused_at = self._notified_at = -1e9
-        self.follow_yaw: Optional[float] = None
         self.shown: list[tuple[Control, Any]] = []  # (control, handle) that follow the session
         off = not operator
         self.access_md = self.gui.add_markdown(self._access_text(), order=1)

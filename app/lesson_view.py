@@ -291,13 +291,13 @@ class LessonView:
             return  # wait for the lesson's map
         self._seen = desk.version
         top = lesson.camera == "top"
+        viewer.chase.reset()  # the chase view starts at the rover's heading
         with viewer._clients_lock:
             clients = list(viewer.clients.values())
         for c in clients:
             try:
                 c.top.value = top
                 c.follow.value = not top
-                c.follow_yaw = None
                 self._top_for.pop(c.client.client_id, None)  # place the top view anew
             except Exception:  # noqa: BLE001 - a browser that just left
                 pass

@@ -36,17 +36,13 @@ from __future__ import annotations
 import contextlib
 import io
 import logging
-import math
 import socket
 import threading
 import time
 from typing import Optional
 
-import numpy as np
-
-from lunar_env.geometry import wrap_angle
-
 from .access import Access, ViserAdapter, operator_url
+from .chase import ChaseCamera, chase_pose, point_cameras
 from .controls import ClientControls
 from .lesson_view import LessonView
 from . import ab_view, whatif
@@ -107,6 +103,7 @@ class LabViewer:
         self.panels = Panels(self.server)
         self.lessons = LessonView()  # the Lessons tab, the map-build note, lesson and top-down cameras
         self.clients: dict[int, ClientControls] = {}
+        self.chase = ChaseCamera()  # the followers' one smoothed heading
         self._clients_lock = threading.Lock()
         # The shared tab handles admit one `with` at a time: browsers connecting together
         # (viser runs connect callbacks in a thread pool) and the publisher making a plot
@@ -150,7 +147,8 @@ class LabViewer:
         op = self.access.admit(client.client_id, hs)
         why = "" if op else self.access.why_watching(client.client_id)
         log.info("browser %s connected (%s)", client.client_id, "operator" if op else f"watching: {why}")
-        cam = self._chase_pose(self.session.frame.snap, None)
+        snap = self.session.frame.snap
+        cam = chase_pose(snap["position"], snap["yaw"])
         client.camera.position, client.camera.look_at = cam[0], cam[1]
         client.camera.up_direction = (0.0, 0.0, 1.0)
         with self._tabs_lock:
@@ -205,7 +203,7 @@ class LabViewer:
         self.drawn_stage = s.stage_label()  # the header names the map in view
         self._zrange = (float(s.heightmap.heights.min()), float(s.heightmap.heights.max()))
         f = s.frame
-        pos, look = self._chase_pose(f.snap, None, back=14.0, up=7.0)
+        pos, look = chase_pose(f.snap["position"], f.snap["yaw"], back=14.0, up=7.0)
         self.server.initial_camera.position = pos
         self.server.initial_camera.look_at = look
         self.server.initial_camera.up = (0.0, 0.0, 1.0)
@@ -304,36 +302,25 @@ class LabViewer:
                 pass
 
     # ------------------------------------------------------------------ cameras
-    @staticmethod
-    def _chase_pose(snap, yaw: Optional[float], back: float = 6.0, up: float = 3.0):
-        p = np.asarray(snap["position"], np.float64)
-        y = snap["yaw"] if yaw is None else yaw
-        fwd = np.array([math.cos(y), math.sin(y), 0.0])
-        return p - back * fwd + np.array([0.0, 0.0, up]), p + 2.0 * fwd
-
     def _follow_cameras(self, snap) -> None:
+        """Every browser that follows the rover gets the one shared chase view (app/chase.py)."""
         with self._clients_lock:
             clients = list(self.clients.values())
+        cams = []
         for c in clients:
-            if self.lessons.top_down(self, c):
-                continue  # this browser looks at the whole map from above
-            if not c.follow.value:
-                c.follow_yaw = None
-                continue
-            # Smooth the heading so the view does not swing with every wiggle of the rover.
-            y = snap["yaw"]
-            if c.follow_yaw is None:
-                c.follow_yaw = y
-            else:
-                c.follow_yaw += 0.25 * wrap_angle(y - c.follow_yaw)
-            pos, look = self._chase_pose(snap, c.follow_yaw)
             try:
-                with c.client.atomic():
-                    c.client.camera.position = pos
-                    c.client.camera.look_at = look
+                if not self.lessons.top_down(self, c) and c.follow.value:
+                    cams.append(c.client.camera)
             except Exception:  # noqa: BLE001 - the browser left
                 pass
-
+        if not cams:
+            self.chase.reset()
+            return
+        pos, look = self.chase.pose(snap)
+        try:
+            point_cameras(cams, pos, look)
+        except Exception:  # noqa: BLE001 - a browser that left while its camera moved
+            pass
 
 
 def _lan_address() -> str:

@@ -202,10 +202,21 @@ def test_a_setting_change_starts_a_new_plot_series(operator):
 
 
 def test_clear_plots_empties_them(operator):
+    # Paused, so no episode ends between the click and the look (small scene1's end every few
+    # seconds, and CI once saw a loaded page only after the next one had refilled the plots).
+    operator.tab("Run")
+    operator.click("pause")
+    operator.wait_for(lambda: "paused" in operator.panel_text(), timeout=30, what="playback paused")
     operator.tab("Metrics")
+    assert legend(operator, "Return per episode")  # lesson 1's episodes so far
     operator.click("Clear plots")
     operator.wait_for(lambda: not legend(operator, "Return per episode"), timeout=30, what="the plots to go")
     operator.wait_text("Plots cleared after episode", timeout=10)
+    operator.tab("Run")
+    operator.click("play")
+    operator.tab("Metrics")
+    operator.wait_for(lambda: legend(operator, "Return per episode"), timeout=120,
+                      what="the plots to fill in again as episodes end")
 
 
 @pytest.mark.parametrize("n", range(2, len(LESSONS) + 1))

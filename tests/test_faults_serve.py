@@ -66,6 +66,11 @@ def _access_md(client: RawClient) -> str:
     return wait_until(find, timeout=20, what="the access text")
 
 
+def _camera_moves(client: RawClient) -> int:
+    with client._lock:
+        return sum(1 for m in client.msgs if m.get("type") == "SetCameraPositionMessage")
+
+
 def _rover_updates(client: RawClient) -> int:
     with client._lock:
         return sum(1 for m in client.msgs if m.get("name") == "/rover" and "Position" in str(m.get("type", "")))
@@ -310,11 +315,15 @@ def test_twenty_visitors_leave_the_operator_its_updates(guarded_viewer, session)
         for c in visitors:
             c.gui(ALPHA)
         time.sleep(2.0)
+        cams = [_camera_moves(c) for c in visitors]
         crowded = rate(8.0)
-        # 20 visitors cost the server's publisher time (about half the rate beside a CI run on 2 cores,
-        # session 24: 9.2 against 17.2 alone, less after the file's other servers); starving the operator is near 0
-        assert crowded >= 0.2 * alone, (f"the operator got {crowded:.1f} rover updates/s with 20 visitors, "
+        # Session 26: the followers' chase view cost the publisher 70 % of its time (viser recomputed
+        # each browser's camera orientation), and the operator got 2-4 updates/s of its 17 with 20
+        # visitors; app/chase.py computes it once (17 of 17 on an idle machine). Starving is near 0.
+        assert crowded >= 0.5 * alone, (f"the operator got {crowded:.1f} rover updates/s with 20 visitors, "
                                         f"against {alone:.1f} alone")
+        moved = [_camera_moves(c) - n for c, n in zip(visitors, cams)]
+        assert min(moved) >= 8, f"a visitor's chase view moved {min(moved)} times in 8 s (10 per s sent)"
         # and it can still change things
         s = op.gui(ALPHA)
         op.send({"type": "GuiUpdateMessage", "uuid": s["uuid"], "updates": {"value": 0.45}})

@@ -565,3 +565,51 @@ def test_controls_come_from_the_table_unclamped_and_restore_the_papers_values(gu
     assert session.settings()["alpha_s"] == 1.0 and session.settings()["slip_a"] == 0.07
     assert session.restore_paper() == "the settings already are the paper's"
     operator.close()
+
+
+# ----------------------------------------------------------------------------- chase camera
+def test_the_shared_chase_view_equals_visers_own_setters():
+    """app/chase.py copies the first follower's orientation to the others instead of having viser
+    recompute it per browser; each copied camera must end as viser's setters would leave it, with
+    the same position and look-at reaching its browser, and a browser with another up direction
+    goes through the setters."""
+    from lunar_demo.app.chase import _set_public, chase_pose, point_cameras
+
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    raws = []
+    try:
+        for n in range(4):
+            raws.append(RawClient(f"ws://127.0.0.1:{server.get_port()}/"))
+            wait_until(lambda: len(server.get_clients()) == n + 1, timeout=20, what=f"browser {n + 1}")
+        time.sleep(0.5)  # each browser's camera report
+        clients = [server.get_clients()[k] for k in sorted(server.get_clients())]
+        for c in clients:
+            c.camera.up_direction = (0.0, 0.0, 1.0)
+        clients[3].camera.up_direction = (0.0, 1.0, 0.0)  # another up: viser's setters
+        pos, look = chase_pose((3.0, -2.0, 0.4), 0.7)
+        assert point_cameras([c.camera for c in clients[:2]] + [clients[3].camera], pos, look) == 1
+        _set_public(clients[2].camera, pos, look)  # the reference: viser's setters alone
+        ref = clients[2].camera
+        for c in clients[:2]:
+            assert np.allclose(c.camera.position, ref.position) and np.allclose(c.camera.look_at, ref.look_at)
+            assert np.allclose(c.camera.wxyz, ref.wxyz)
+        assert np.allclose(clients[3].camera.look_at, look) and not np.allclose(clients[3].camera.wxyz, ref.wxyz)
+
+        def last(raw, kind):
+            with raw._lock:
+                return next(m for m in reversed(raw.msgs) if m.get("type") == kind)
+
+        for kind, field in (("SetCameraPositionMessage", "position"), ("SetCameraLookAtMessage", "look_at")):
+            wait_until(lambda: all(any(m.get("type") == kind for m in r.msgs) for r in raws), timeout=10,
+                       what=kind)
+            for r in raws:
+                assert np.allclose(last(r, kind)[field], last(raws[2], kind)[field]), (kind, r)
+        # An unmoved camera is sent nothing, as viser's setters send nothing.
+        before = len(raws[1].msgs)
+        assert point_cameras([c.camera for c in clients[:2]], pos, look) == 0
+        time.sleep(0.5)
+        assert not [m for m in raws[1].msgs[before:] if m.get("type", "").startswith("SetCamera")]
+    finally:
+        for r in raws:
+            r.close()
+        server.stop()
