@@ -78,9 +78,20 @@ class CloneError(ValueError):
     """Bad cloning input (no demonstrations, noise out of range)."""
 
 
-def _check(cfg: CloneConfig) -> None:
+def clone_config(spec: Any, gamma: float = 0.99, fan: Optional[int] = None) -> CloneConfig:
+    """The cloning a :class:`~.train_spec.TrainSpec` asks for (``--bc-*``, ``--dagger-iters``;
+    the hazard fan's memory from ``--hp seen_fan`` unless ``fan`` is given)."""
+    if fan is None:
+        fan = int(spec.hyper.get("seen_fan", 0) or 0)
+    return CloneConfig(episodes=spec.bc_episodes, noise=spec.bc_noise, epochs=spec.bc_epochs, gamma=gamma,
+                       expert=spec.bc_expert, dagger_iters=spec.dagger_iters, fan=int(fan), soft=spec.bc_soft)
+
+
+def check_clone(cfg: CloneConfig) -> None:
+    """Refuse cloning settings that cannot work, saying what to change (``train`` calls this
+    before it writes anything)."""
     if cfg.episodes < 1:
-        raise CloneError(f"--bc-episodes must be at least 1 to clone A*, got {cfg.episodes}")
+        raise CloneError(f"--bc-episodes must be at least 1 to clone an expert, got {cfg.episodes}")
     if not 0.0 <= cfg.noise < 1.0:
         raise CloneError(f"--bc-noise must be in [0, 1), got {cfg.noise}")
     if cfg.expert not in EXPERTS:
@@ -152,7 +163,7 @@ def collect_demonstrations(env, cfg: CloneConfig, seed: int, first: int = 0, cou
     """
     from .baselines import action_distribution
 
-    _check(cfg)
+    check_clone(cfg)
     count = cfg.episodes - first if count is None else count
     expert = EXPERTS[cfg.expert](cfg.fan)
     n_actions = int(env.action_space.n)
@@ -256,7 +267,7 @@ def clone_policy(policy, demos: dict[str, Any], cfg: CloneConfig, seed: int,
     """
     import torch as th
 
-    _check(cfg)
+    check_clone(cfg)
     obs, actions, returns = demos["obs"], demos["actions"], demos["returns"]
     probs = demos.get("probs")
     n = len(actions)
@@ -342,9 +353,7 @@ def clone_expert(model, spec: "TrainSpec", pcfg, workers: int = 1, out: Optional
     """
     from .store import save_policy
 
-    cfg = CloneConfig(episodes=spec.bc_episodes, noise=spec.bc_noise, epochs=spec.bc_epochs, gamma=pcfg.gamma,
-                      expert=spec.bc_expert, dagger_iters=spec.dagger_iters, fan=int(getattr(pcfg, "seen_fan", 0) or 0),
-                      soft=spec.bc_soft)
+    cfg = clone_config(spec, gamma=pcfg.gamma, fan=int(getattr(pcfg, "seen_fan", 0) or 0))
     stage = spec.stages[0]
     t0 = time.perf_counter()
     workers = max(1, min(int(workers), cfg.episodes))

@@ -267,20 +267,12 @@ def check_run(spec: TrainSpec, resume: bool = False) -> tuple[TrainSpec, TrainSt
     if spec.bc_episodes > 0 and spec.algo != "ppo":
         raise TrainError(f"--bc-episodes clones an expert into a PPO policy; {spec.algo} is not supported")
     if spec.bc_episodes > 0:
-        from .imitation import EXPERTS
+        from .imitation import CloneError, check_clone, clone_config
 
-        if spec.bc_expert not in EXPERTS:
-            raise TrainError(f"unknown --bc-expert {spec.bc_expert!r}; valid experts are: {', '.join(EXPERTS)}")
-        if spec.dagger_iters < 0:
-            raise TrainError(f"--dagger-iters must be ≥ 0, got {spec.dagger_iters}")
-        if not spec.bc_soft >= 0:
-            raise TrainError(f"--bc-soft must be ≥ 0 rad, got {spec.bc_soft}")
-        if spec.bc_soft > 0 and spec.bc_expert == "astar":
-            raise TrainError("--bc-soft spreads a local planner's label over its near-best headings; A* has no "
-                             "heading scores: add --bc-expert local, local-seen or local-seen-fan, or drop --bc-soft")
-        if spec.bc_expert == "local-seen-fan" and not int(spec.hyper.get("seen_fan", 0) or 0):
-            raise TrainError("--bc-expert local-seen-fan decides on the hazard fan's measured slopes, so the policy "
-                             "must see that fan: add --hp seen_fan=K (16 as the fan agents)")
+        try:
+            check_clone(clone_config(spec))
+        except CloneError as exc:
+            raise TrainError(str(exc)) from None
     return spec, state, ckpt, skipped
 
 

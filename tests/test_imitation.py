@@ -323,6 +323,15 @@ def test_cloning_fits_soft_labels_and_the_cli_records_them(tmp_path):
     r = runner.invoke(app, ["train", "--stages", "scene1", "--timesteps", "0", "--small", "--out", str(tmp_path / "a"),
                             "--bc-episodes", "2", "--bc-soft", "0.1"])
     assert r.exit_code != 0 and "--bc-expert local" in str(r.exception) and not (tmp_path / "a").exists()
+    # every cloning check (imitation.check_clone) runs before the run folder is made, also for
+    # input the CLI's own ranges would stop (the Python API, the lab's trainer)
+    from lunar_demo.agents.train import check_run
+    from lunar_demo.agents.train_spec import TrainError, TrainSpec
+
+    with pytest.raises(TrainError, match="epochs"):
+        check_run(TrainSpec(stages=["scene1"], timesteps=0, small=True, out=str(tmp_path / "b"), bc_episodes=2,
+                            bc_epochs=0), resume=False)
+    assert not (tmp_path / "b").exists()
 
 
 def test_the_train_help_shows_its_units_in_brackets():
