@@ -1,5 +1,5 @@
-"""The chase camera: every following browser's view behind the rover, at a cost that does not
-grow with the room.
+"""The chase camera: every following browser's view behind the rover, computed once however
+many browsers follow.
 
 viser's camera setters recompute the camera's orientation on the server each time one is set
 (``CameraHandle._update_wxyz``: about 0.8 ms of Python, twice per position-and-look-at). At
@@ -53,37 +53,43 @@ def _set_public(camera, pos: np.ndarray, look: np.ndarray) -> None:
         camera.look_at = look
 
 
+def _copy(camera, ref, pos: np.ndarray, look: np.ndarray, msgs) -> bool:
+    """Give ``camera`` the reference camera's orientation for this pose; False where viser's
+    internals are not as expected or its up direction differs (use the setters then)."""
+    st = getattr(camera, "_state", None)
+    conn = getattr(getattr(camera, "client", None), "_websock_connection", None)
+    if st is None or conn is None or not np.array_equal(getattr(st, "up_direction", None), ref.up_direction):
+        return False
+    if np.allclose(st.position, pos) and np.allclose(st.look_at, look):
+        return True  # viser's setters send nothing for an unmoved camera either
+    st.position, st.look_at, st.wxyz = np.array(pos, np.float64), np.array(look, np.float64), ref.wxyz.copy()
+    st.update_timestamp = time.time()
+    with camera.client.atomic():
+        conn.queue_message(msgs.SetCameraPositionMessage(tuple(float(v) for v in pos)))
+        conn.queue_message(msgs.SetCameraLookAtMessage(tuple(float(v) for v in look)))
+    return True
+
+
 def point_cameras(cameras: Iterable[Any], pos: np.ndarray, look: np.ndarray) -> int:
-    """Put each viser camera at ``pos`` looking at ``look``; returns how many took the shared
-    orientation (the rest went through viser's setters)."""
-    cameras = list(cameras)
-    if not cameras:
-        return 0
-    first = cameras[0]
-    _set_public(first, pos, look)
+    """Put each viser camera at ``pos`` looking at ``look``; returns how many took the first
+    one's orientation or were there already (the rest went through viser's setters). A camera
+    that fails (its browser left, or has not reported its camera yet) is skipped, and the
+    others still move."""
     try:
         from viser import _messages as msgs
-
-        ref = first._state
-        wxyz, up = ref.wxyz, ref.up_direction
-    except (ImportError, AttributeError):
-        for cam in cameras[1:]:
+    except ImportError:
+        msgs = None
+    ref, copied = None, 0
+    for cam in cameras:
+        try:
+            if ref is not None and msgs is not None and _copy(cam, ref, pos, look, msgs):
+                copied += 1
+                continue
             _set_public(cam, pos, look)
-        return 0
-    p, q = tuple(float(v) for v in pos), tuple(float(v) for v in look)
-    shared = 0
-    for cam in cameras[1:]:
-        st = getattr(cam, "_state", None)
-        conn = getattr(getattr(cam, "client", None), "_websock_connection", None)
-        if st is None or conn is None or not np.array_equal(getattr(st, "up_direction", None), up):
-            _set_public(cam, pos, look)
+            if ref is None:
+                ref = getattr(cam, "_state", None)
+                if ref is None or not hasattr(ref, "wxyz") or not hasattr(ref, "up_direction"):
+                    ref, msgs = None, None  # viser keeps its camera state elsewhere: setters for all
+        except Exception:  # noqa: BLE001 - a browser that left or has not reported its camera yet
             continue
-        if np.allclose(st.position, pos) and np.allclose(st.look_at, look):
-            continue  # viser's setters send nothing for an unmoved camera either
-        st.position, st.look_at, st.wxyz = np.array(pos, np.float64), np.array(look, np.float64), wxyz.copy()
-        st.update_timestamp = time.time()
-        with cam.client.atomic():
-            conn.queue_message(msgs.SetCameraPositionMessage(p))
-            conn.queue_message(msgs.SetCameraLookAtMessage(q))
-        shared += 1
-    return shared
+    return copied

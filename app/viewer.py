@@ -317,10 +317,7 @@ class LabViewer:
             self.chase.reset()
             return
         pos, look = self.chase.pose(snap)
-        try:
-            point_cameras(cams, pos, look)
-        except Exception:  # noqa: BLE001 - a browser that left while its camera moved
-            pass
+        point_cameras(cams, pos, look)  # a browser that left is skipped there
 
 
 def _lan_address() -> str:

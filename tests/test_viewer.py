@@ -606,9 +606,14 @@ def test_the_shared_chase_view_equals_visers_own_setters():
                 assert np.allclose(last(r, kind)[field], last(raws[2], kind)[field]), (kind, r)
         # An unmoved camera is sent nothing, as viser's setters send nothing.
         before = len(raws[1].msgs)
-        assert point_cameras([c.camera for c in clients[:2]], pos, look) == 0
+        assert point_cameras([c.camera for c in clients[:2]], pos, look) == 1
         time.sleep(0.5)
         assert not [m for m in raws[1].msgs[before:] if m.get("type", "").startswith("SetCamera")]
+        # A browser that fails (it left) is skipped and the others still move.
+        pos2, look2 = chase_pose((4.0, -2.0, 0.4), 0.9)
+        assert point_cameras([object(), clients[0].camera, clients[1].camera], pos2, look2) == 1
+        assert np.allclose(clients[1].camera.position, pos2) and np.allclose(clients[1].camera.look_at, look2)
+        assert np.allclose(clients[1].camera.wxyz, clients[0].camera.wxyz)
     finally:
         for r in raws:
             r.close()
