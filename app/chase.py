@@ -32,7 +32,7 @@ def chase_pose(position, yaw: float, back: float = BACK_M, up: float = UP_M) -> 
 
 
 class ChaseCamera:
-    """The one smoothed heading the following browsers share, and the cameras it moves."""
+    """The one smoothed heading the following browsers share (:func:`point_cameras` moves them)."""
 
     def __init__(self) -> None:
         self.yaw: Optional[float] = None
@@ -53,9 +53,10 @@ def _set_public(camera, pos: np.ndarray, look: np.ndarray) -> None:
         camera.look_at = look
 
 
-def _copy(camera, ref, pos: np.ndarray, look: np.ndarray, msgs) -> bool:
+def _copy(camera, ref, pos: np.ndarray, look: np.ndarray, msgs, sent: tuple[tuple, tuple]) -> bool:
     """Give ``camera`` the reference camera's orientation for this pose; False where viser's
-    internals are not as expected or its up direction differs (use the setters then)."""
+    internals are not as expected or its up direction differs (use the setters then).
+    ``sent``: the position and look-at as the messages carry them."""
     st = getattr(camera, "_state", None)
     conn = getattr(getattr(camera, "client", None), "_websock_connection", None)
     if st is None or conn is None or not np.array_equal(getattr(st, "up_direction", None), ref.up_direction):
@@ -65,8 +66,8 @@ def _copy(camera, ref, pos: np.ndarray, look: np.ndarray, msgs) -> bool:
     st.position, st.look_at, st.wxyz = np.array(pos, np.float64), np.array(look, np.float64), ref.wxyz.copy()
     st.update_timestamp = time.time()
     with camera.client.atomic():
-        conn.queue_message(msgs.SetCameraPositionMessage(tuple(float(v) for v in pos)))
-        conn.queue_message(msgs.SetCameraLookAtMessage(tuple(float(v) for v in look)))
+        conn.queue_message(msgs.SetCameraPositionMessage(sent[0]))
+        conn.queue_message(msgs.SetCameraLookAtMessage(sent[1]))
     return True
 
 
@@ -80,9 +81,10 @@ def point_cameras(cameras: Iterable[Any], pos: np.ndarray, look: np.ndarray) -> 
     except ImportError:
         msgs = None
     ref, copied = None, 0
+    sent = (tuple(float(v) for v in pos), tuple(float(v) for v in look))  # the messages' vectors, made once
     for cam in cameras:
         try:
-            if ref is not None and msgs is not None and _copy(cam, ref, pos, look, msgs):
+            if ref is not None and msgs is not None and _copy(cam, ref, pos, look, msgs, sent):
                 copied += 1
                 continue
             _set_public(cam, pos, look)
