@@ -87,7 +87,9 @@ def test_the_ab_view_shows_two_rovers_and_the_shared_card(operator, browser, lab
     operator.screenshot(str(artifacts / "ab_two_rovers.png"))
     visitor = LabPage(browser, lab.visitor, width=1024, height=700)
     try:
-        visitor.wait_text("Watching", timeout=60)
+        # The page's load and the lab's first message share the loaded cores with the A/B's
+        # two rovers: one CI run took 43 s to connect this visitor and then ran out of a 60 s wait.
+        visitor.wait_text("Watching", timeout=120)
         visitor.tab("Compare")
         visitor.wait_text("A/B on the same tasks", timeout=30)
         assert visitor.page.get_by_role("button", name="start A/B", exact=True).is_disabled()
